@@ -7,22 +7,24 @@ Rφ / mean(|G|)². This module computes exactly that **from MCAP logs alone** (D
 mission and site it reads ``/frontal_points/estimate`` (p̃ˆ) and ``/frontal_points/truth`` (p̃)
 and the mission configuration (``identification_rms``, ``r_phi_scaled``, ...), and nothing else.
 
-Two readers give the same numbers:
+Both readers go through the one scan core and the contract's checks
+(:mod:`pursuit_replay.scan`, :mod:`pursuit_replay.schema`) and give the same numbers:
 
-* ``reader="replay"`` goes through the log contract's reader,
-  :func:`pursuit_replay.replay.open_log`, which decodes every topic of the log;
-* ``reader="fast"`` (the default) is a filtered reader private to this module. It opens the MCAP
-  summary, checks the same things the contract requires (MCAP magic, chunk CRCs, schema version,
-  schema names and encodings, required configuration keys, the two topics present, one value
-  per site), then decompresses each chunk and decodes (with ``orjson``) only the messages of the
-  two channels it needs. Skipping the other channels' JSON, the vehicle, network and field
-  topics above all, is what makes analysis faster than a bare read-and-decode of the same logs
-  (the issue asks for at least 80 % of it; :func:`bench_analysis` measures both).
+* ``reader="fast"`` (the default) decodes only the two topics it needs (every chunk is still
+  read, its CRC checked and its definitions taken): skipping the other topics' JSON is what
+  makes analysis several times faster than a bare mcap read-and-decode of the same logs
+  (``benchmarks/bench_read.py`` measures both);
+* ``reader="replay"`` goes through :func:`pursuit_replay.replay.open_log`, which decodes and
+  checks every topic.
+
+Truth and estimate are matched by each message's integer ``step``, never by position or log
+time.
 
 Logs that are truncated (cut short: no MCAP footer), failed (``mission_status`` says so),
 incomplete (no ``mission_status``: the process died), unreadable (not MCAP, bad CRC, unknown
-schema version, missing topic) or duplicated are **reported and left out**, never averaged in
-(:class:`LeftOut`).
+schema version, missing topic, a value outside the contract) or duplicated are **reported and
+left out with a one-line reason** (the same text ``pursuit-replay info`` prints), never averaged
+in (:class:`LeftOut`); one malformed log never stops the table of the good ones.
 
 Results. :func:`analyze_logs` returns an :class:`Analysis`: an ``xarray.Dataset`` with dims
 ``(dataset, controller, r_phi, instance, site)`` (``r_phi`` is the configuration's
@@ -42,9 +44,6 @@ import io
 import json
 import math
 import os
-import struct
-import time
-import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +55,7 @@ import xarray as xr
 
 from . import schema
 from .errors import LogError
+from .scan import DEFAULT_LIMITS, LogArrays, ScanLimits, read_log
 
 __all__ = [
     "Reader",
@@ -65,7 +65,6 @@ __all__ = [
     "LeftOut",
     "Crossover",
     "Analysis",
-    "AnalysisBench",
     "CONTROLLER_ORDER",
     "collect_logs",
     "read_log_arrays",
@@ -74,11 +73,10 @@ __all__ = [
     "analyze_logs",
     "summarize",
     "find_crossovers",
-    "bare_mcap_read",
-    "bench_analysis",
 ]
 
 Reader = Literal["fast", "replay"]
+#: Why a log is left out, in one word (the one-line reason itself is ``LeftOut.reason``).
 LeftOutReason = Literal["truncated", "failed", "incomplete", "unreadable", "duplicate", "non-finite"]
 
 TRUTH = "/frontal_points/truth"
@@ -98,57 +96,9 @@ CONTROLLER_ORDER: tuple[str, ...] = (
 #: Pairs whose crossover the paper discusses (§6.2.2): listed first in reports.
 MAIN_PAIRS: tuple[tuple[str, str], ...] = (("all-or-none", "loners"), ("naive", "loners"))
 
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_MESSAGE = 0x05
-_OP_CHUNK = 0x06
-_MSG_HEADER = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
-_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, usize, crc, compression len
-
-
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class LogArrays:
-    """What the filtered reader took from one log.
-
-    Attributes
-    ----------
-    path : str
-    config : dict
-        The ``mission`` metadata, each value JSON-decoded.
-    status : {"complete", "failed", "incomplete"}
-        From ``mission_status``; ``incomplete`` when that record is absent (the writer died).
-    error : str or None
-        The recorder's error text of a failed mission.
-    truncated : bool
-        True when the file has no MCAP footer (cut short). Unless ``partial=True`` was asked,
-        nothing is read from such a file beyond its metadata.
-    steps_recorded : int or None
-        ``mission_status.steps_recorded``.
-    topics : tuple of str
-        Every topic of the log.
-    message_count : int
-        Messages in the log, all topics (from the message index records that follow each
-        chunk, or counted).
-    arrays : dict
-        ``{topic: {field: ndarray}}`` for the topics asked for, stacked over messages in log
-        order, plus ``"step"`` (int) and ``"log_time_ns"`` (int) per topic. Per-site fields are
-        ``(T, N)``; ``/field`` gives its fixed grid ``x`` ``(nx,)``, ``y`` ``(ny,)`` and ``phi``
-        ``(T, ny, nx)``.
-    """
-
-    path: str
-    config: dict[str, Any]
-    status: schema.Status
-    error: str | None
-    truncated: bool
-    steps_recorded: int | None
-    topics: tuple[str, ...]
-    message_count: int
-    arrays: dict[str, dict[str, np.ndarray]] = field(repr=False)
 
 
 def collect_logs(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
@@ -185,360 +135,6 @@ def collect_logs(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list
     return unique
 
 
-def _decode_config(path: str, record: Mapping[str, str]) -> dict[str, Any]:
-    config: dict[str, Any] = {}
-    for key, raw in record.items():
-        try:
-            config[key] = json.loads(raw)
-        except ValueError as exc:
-            raise LogError(
-                f"{path}: metadata {schema.MISSION_METADATA!r} key {key!r} is not JSON ({exc}); "
-                "every configuration value must be JSON-encoded"
-            ) from None
-    missing = [k for k in schema.REQUIRED_CONFIG if k not in config]
-    if missing:
-        raise LogError(
-            f"{path}: metadata {schema.MISSION_METADATA!r} lacks {', '.join(missing)}; "
-            "re-record the mission with a recorder that follows pursuit_replay.schema"
-        )
-    version = str(config["schema_version"])
-    if version not in schema.SUPPORTED_SCHEMA_VERSIONS:
-        raise LogError(
-            f"{path}: log schema version {version!r} is not supported (this reader knows "
-            f"{', '.join(sorted(schema.SUPPORTED_SCHEMA_VERSIONS))}); upgrade pursuit_replay"
-        )
-    return config
-
-
-def _status_of(path: str, record: Mapping[str, str] | None) -> tuple[schema.Status, str | None, int | None]:
-    if record is None:
-        return "incomplete", None, None
-    try:
-        status = json.loads(record["status"])
-        error = json.loads(record.get("error", "null"))
-        steps = json.loads(record.get("steps_recorded", "null"))
-    except (KeyError, ValueError) as exc:
-        raise LogError(f"{path}: unreadable {schema.STATUS_METADATA!r} metadata ({exc!r})") from None
-    if status not in ("complete", "failed"):
-        raise LogError(f"{path}: {schema.STATUS_METADATA!r} has unknown status {status!r}")
-    try:
-        steps = None if steps is None else int(steps)
-    except (TypeError, ValueError):
-        raise LogError(f"{path}: {schema.STATUS_METADATA!r} steps_recorded = {steps!r} is not an integer") from None
-    return status, (None if error in (None, "") else str(error)), steps
-
-
-def _check_schema_record(path: str, name: str, encoding: str, data: bytes) -> None:
-    """The rules of the log contract for a schema record (as pursuit_replay.replay applies them)."""
-    if encoding != "jsonschema":
-        raise LogError(f"{path}: schema {name!r} has encoding {encoding!r}; expected 'jsonschema'")
-    base, sep, version = name.rpartition("@")
-    if not sep or version not in schema.SUPPORTED_SCHEMA_VERSIONS:
-        raise LogError(
-            f"{path}: schema {name!r} is not of a supported schema version (this reader knows "
-            f"{', '.join(sorted(schema.SUPPORTED_SCHEMA_VERSIONS))}, names ending '@<version>'); "
-            "upgrade pursuit_replay or re-record the mission"
-        )
-    try:
-        doc = orjson.loads(data)
-    except orjson.JSONDecodeError as exc:
-        raise LogError(f"{path}: schema {name!r} is not valid JSON ({exc})") from None
-    if not isinstance(doc, dict) or str(doc.get("x-schema-version")) not in schema.SUPPORTED_SCHEMA_VERSIONS:
-        raise LogError(f"{path}: JSON Schema {name!r} lacks a supported x-schema-version")
-
-
-_ZSTD = None
-
-
-def _decompress(path: str, compression: str, data: bytes, size: int, offset: int) -> bytes:
-    global _ZSTD
-    if compression == "":
-        return data
-    if compression == "zstd":
-        import zstandard
-
-        if _ZSTD is None:
-            _ZSTD = zstandard.ZstdDecompressor()
-        try:
-            return _ZSTD.decompress(data, max_output_size=size)
-        except zstandard.ZstdError as exc:
-            raise LogError(f"{path}: chunk at byte {offset} does not decompress ({exc})") from None
-    if compression == "lz4":
-        try:
-            import lz4.frame  # type: ignore[import-not-found]
-        except ImportError:
-            raise LogError(
-                f"{path}: chunk at byte {offset} is lz4-compressed; install lz4 to read it"
-            ) from None
-        return lz4.frame.decompress(data)
-    raise LogError(f"{path}: chunk at byte {offset} uses unknown compression {compression!r}")
-
-
-class _Collector:
-    """Gathers the raw JSON payloads of the wanted topics; decodes them per topic in one go."""
-
-    def __init__(self, path: str, topics: Sequence[str], n_sites: int | None):
-        self.path = path
-        self.n_sites = n_sites
-        self.raw: dict[str, tuple[list, list]] = {}
-        for t in topics:
-            if t not in schema.TOPICS:
-                raise LogError(f"{path}: {t} is not a topic of the log contract")
-            self.raw[t] = ([], [])
-
-    def add(self, topic: str, log_time: int, payload: bytes | memoryview) -> None:
-        times, payloads = self.raw[topic]
-        times.append(log_time)
-        payloads.append(payload)
-
-    def _decode(self, topic: str) -> tuple[list[int], list[dict]]:
-        times, payloads = self.raw[topic]
-        try:
-            if len(payloads) and sum(len(p) for p in payloads[:4]) > 4 * 65536:
-                msgs = [orjson.loads(p) for p in payloads]  # big messages (/field): no joined copy
-            else:  # small messages: one JSON array of them all, one orjson call
-                msgs = orjson.loads(b"[" + b",".join(payloads) + b"]")
-        except orjson.JSONDecodeError:
-            for t, p in zip(times, payloads):
-                try:
-                    orjson.loads(p)
-                except orjson.JSONDecodeError as exc:
-                    raise LogError(f"{self.path}: a {topic} message at log time {t} ns is not "
-                                   f"JSON ({exc})") from None
-            raise
-        if not all(type(m) is dict for m in msgs):
-            bad = next(t for t, m in zip(times, msgs) if type(m) is not dict)
-            raise LogError(f"{self.path}: a {topic} message at log time {bad} ns is not a JSON object")
-        return times, msgs
-
-    def _column(self, topic: str, times: list[int], msgs: list[dict], name: str) -> list:
-        try:
-            return [m[name] for m in msgs]
-        except KeyError:
-            for t, m in zip(times, msgs):
-                if name not in m:
-                    raise LogError(
-                        f"{self.path}: {topic} message at log time {t} ns (step "
-                        f"{m.get('step', '?')}) lacks field {name!r}; see pursuit_replay.schema "
-                        "for the fields of each topic"
-                    ) from None
-            raise
-
-    def arrays(self) -> dict[str, dict[str, np.ndarray]]:
-        out: dict[str, dict[str, np.ndarray]] = {}
-        for topic in self.raw:
-            spec = schema.TOPICS[topic]
-            times, msgs = self._decode(topic)
-            steps = np.asarray(self._column(topic, times, msgs, "step"), dtype=np.int64)
-            arr: dict[str, np.ndarray] = {"step": steps, "log_time_ns": np.asarray(times, dtype=np.int64)}
-            for f in spec.fields:
-                values = self._column(topic, times, msgs, f.name)
-                dtype = bool if f.kind == "boolean" else (np.int64 if f.kind == "integer" else float)
-                try:
-                    a = np.array(values, dtype=dtype)
-                except (ValueError, TypeError):
-                    a = None
-                if a is None or (f.shape == "site" and a.ndim != 2 and len(values)):
-                    lengths = {len(v) if isinstance(v, list) else -1 for v in values}
-                    raise LogError(
-                        f"{self.path}: {topic} field {f.name!r} has rows of lengths "
-                        f"{sorted(lengths)}; every message must carry one value per site "
-                        "(or one grid of a fixed shape)"
-                    )
-                if f.shape == "site" and self.n_sites is not None and a.size and a.shape[1] != self.n_sites:
-                    raise LogError(
-                        f"{self.path}: {topic} field {f.name!r} carries {a.shape[1]} values per "
-                        f"message (step {int(steps[0])}) but the configuration has n_sites = "
-                        f"{self.n_sites}"
-                    )
-                if f.shape == "site" and not len(values):
-                    a = a.reshape(0, self.n_sites or 0)
-                if f.shape in ("x", "y") and len(values):
-                    if a.ndim != 2:
-                        raise LogError(f"{self.path}: {topic} grid axis {f.name!r} is not 1-D")
-                    moved = np.flatnonzero(np.any(a != a[0], axis=1))
-                    if moved.size:
-                        raise LogError(
-                            f"{self.path}: {topic} grid axis {f.name!r} changes at step "
-                            f"{int(steps[moved[0]])}; the grid must be fixed for the whole log"
-                        )
-                    a = a[0]
-                arr[f.name] = a
-            out[topic] = arr
-        return out
-
-
-# MCAP record opcodes (mcap.dev/spec)
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x03, 0x04, 0x07, 0x0C, 0x0F
-_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_REC = struct.Struct("<BQ")
-_MSG = struct.Struct("<HIQ")  # channel id, sequence, log time
-
-
-def _string(buf: bytes, pos: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, pos)
-    pos += 4
-    return buf[pos:pos + n].decode(), pos + n
-
-
-def _string_map(buf: bytes, pos: int) -> tuple[dict[str, str], int]:
-    (n,) = _U32.unpack_from(buf, pos)
-    pos += 4
-    end = pos + n
-    out: dict[str, str] = {}
-    while pos < end:
-        k, pos = _string(buf, pos)
-        v, pos = _string(buf, pos)
-        out[k] = v
-    return out, end
-
-
-@dataclass
-class _Scan:
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    schemas: dict[int, tuple[str, str, bytes]] = field(default_factory=dict)
-    channels: dict[int, tuple[str, int, str]] = field(default_factory=dict)  # topic, schema, enc
-    message_count: int = 0
-    truncated: bool = False
-
-
-def _scan(path: str, buf: bytes, wanted: set[str], collector: _Collector | None) -> _Scan:
-    """Walk the data section of an MCAP file record by record.
-
-    Top-level records are skipped by their length prefix except schemas, channels, metadata
-    and chunks. A chunk is decompressed (and its CRC checked) only if the message index
-    records that follow it name a wanted channel, or if it has none; inside it, message
-    records of the wanted channels are handed to ``collector`` without building objects.
-    The data-section CRC of the DataEnd record is checked when the file is whole.
-    """
-    sc = _Scan()
-    size = len(buf)
-    whole = size >= 2 * len(_MAGIC) and buf[-len(_MAGIC):] == _MAGIC
-    pos = len(_MAGIC)
-    wanted_ids: dict[int, str] = {}
-    pending: tuple[int, int] | None = None  # (chunk record start, record end) awaiting its indexes
-    pending_ids: set[int] = set()
-    pending_count = 0  # messages the pending chunk's index records have counted
-
-    def flush_chunk() -> None:
-        nonlocal pending
-        if pending is None:
-            return
-        start, end = pending
-        pending = None
-        # Decompress a chunk if it may hold a wanted channel's messages, a channel not yet
-        # defined (schemas and channels live inside the first chunk), or has no index at all.
-        if (not pending_ids or any(c not in sc.channels for c in pending_ids)
-                or (collector is not None and any(c in wanted_ids for c in pending_ids))):
-            _chunk(path, buf, start, end, wanted, wanted_ids, collector, sc, count=not pending_ids)
-
-    def cut() -> None:
-        # The file ends here. The pending chunk is whole but its index records may be cut:
-        # forget them, so the chunk is decompressed and its messages counted directly.
-        nonlocal pending_ids, pending_count
-        sc.truncated = True
-        sc.message_count -= pending_count
-        pending_ids, pending_count = set(), 0
-
-    while True:
-        if pos + 9 > size:
-            cut()
-            break
-        op, length = _REC.unpack_from(buf, pos)
-        body, end = pos + 9, pos + 9 + length
-        if end > size:
-            if whole:
-                raise LogError(f"{path}: corrupt MCAP: the record at byte {pos} (opcode {op:#x}) "
-                               f"claims {length} bytes, past the end of the file")
-            cut()
-            break
-        if op != _OP_MESSAGE_INDEX:
-            flush_chunk()
-        if op == _OP_CHUNK:
-            pending, pending_ids, pending_count = (pos, end), set(), 0
-        elif op == _OP_MESSAGE_INDEX:
-            (cid,) = _U16.unpack_from(buf, body)
-            (nbytes,) = _U32.unpack_from(buf, body + 2)
-            pending_ids.add(cid)
-            pending_count += nbytes // 16
-            sc.message_count += nbytes // 16
-        elif op == _OP_SCHEMA or op == _OP_CHANNEL:
-            _definition(buf, op, body, wanted, wanted_ids, sc)
-        elif op == _OP_METADATA:
-            name, q = _string(buf, body)
-            sc.metadata[name], _ = _string_map(buf, q)
-        elif op == _OP_MESSAGE and collector is not None:  # an unchunked file
-            sc.message_count += 1
-            cid, _seq, log_time = _MSG.unpack_from(buf, body)
-            if cid in wanted_ids:
-                collector.add(wanted_ids[cid], log_time, memoryview(buf)[body + _MSG_HEADER:end])
-        elif op == _OP_MESSAGE:
-            sc.message_count += 1
-        elif op == _OP_DATA_END:
-            (crc,) = _U32.unpack_from(buf, body)
-            if crc and zlib.crc32(memoryview(buf)[:pos]) != crc:
-                raise LogError(f"{path}: the data section fails its CRC check (the file is "
-                               "corrupt); re-record the mission")
-            break
-        pos = end
-    flush_chunk()
-    # A file without a footer is cut (crash, full disk); one with it is whole.
-    if not whole:
-        sc.truncated = True
-    return sc
-
-
-def _chunk(path: str, buf: bytes, start: int, end: int, wanted: set[str], wanted_ids: dict[int, str],
-           collector: _Collector | None, sc: _Scan, *, count: bool) -> None:
-    op, _length, _t0, _t1, usize, crc, clen = _CHUNK_HEAD.unpack_from(buf, start)
-    pos = start + _CHUNK_HEAD.size
-    compression = buf[pos:pos + clen].decode()
-    pos += clen
-    (dlen,) = _U64.unpack_from(buf, pos)
-    pos += 8
-    if pos + dlen > end:
-        raise LogError(f"{path}: chunk at byte {start} is longer than its record; the file is corrupt")
-    data = _decompress(path, compression, buf[pos:pos + dlen], usize, start)
-    if crc and zlib.crc32(data) != crc:
-        raise LogError(f"{path}: chunk at byte {start} fails its CRC check (the file is corrupt); "
-                       "re-record the mission")
-    view = memoryview(data)
-    off, stop = 0, len(data)
-    unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
-    add = collector.add if collector is not None else None
-    while off < stop:
-        op, length = unpack_rec(data, off)
-        body = off + 9
-        if op == _OP_MESSAGE:
-            if count:
-                sc.message_count += 1
-            if add is not None:
-                cid, _seq, log_time = unpack_msg(data, body)
-                topic = wanted_ids.get(cid)
-                if topic is not None:
-                    add(topic, log_time, view[body + _MSG_HEADER: body + length])
-        elif op == _OP_CHANNEL or op == _OP_SCHEMA:
-            _definition(data, op, body, wanted, wanted_ids, sc)
-        off = body + length
-
-
-def _definition(buf: bytes, op: int, body: int, wanted: set[str], wanted_ids: dict[int, str], sc: _Scan) -> None:
-    """Record a schema or channel record (top level or inside a chunk)."""
-    if op == _OP_SCHEMA:
-        (sid,) = _U16.unpack_from(buf, body)
-        name, q = _string(buf, body + 2)
-        enc, q = _string(buf, q)
-        (n,) = _U32.unpack_from(buf, q)
-        sc.schemas[sid] = (name, enc, bytes(buf[q + 4:q + 4 + n]))
-    else:
-        cid, sid = struct.unpack_from("<HH", buf, body)
-        topic, q = _string(buf, body + 4)
-        enc, q = _string(buf, q)
-        sc.channels[cid] = (topic, sid, enc)
-        if topic in wanted:
-            wanted_ids[cid] = topic
-
-
 def read_log_arrays(
     path: str | os.PathLike,
     topics: Sequence[str] = (TRUTH, ESTIMATE),
@@ -546,105 +142,31 @@ def read_log_arrays(
     messages: bool = True,
     partial: bool = False,
     require: bool = True,
+    limits: ScanLimits = DEFAULT_LIMITS,
 ) -> LogArrays:
     """Read the configuration, status and the given topics of one log, decoding nothing else.
 
-    Parameters
-    ----------
-    path : path-like
-        An MCAP mission log (pursuit_replay.schema).
-    topics : sequence of str
-        Topics to decode. Every one must be in the log (except in a truncated log).
-    messages : bool, keyword-only
-        False reads only metadata and status (and the message count); ``arrays`` stays empty.
-    partial : bool, keyword-only
-        Also decode the messages of a truncated log (every complete chunk before the cut).
-        By default a truncated log comes back with no arrays.
-    require : bool, keyword-only
-        Raise if one of ``topics`` is not in the log; with False a missing topic is simply
-        absent from ``arrays``.
-
-    Returns
-    -------
-    LogArrays
+    The contract reader :func:`pursuit_replay.scan.read_log` with this module's defaults: by
+    default a truncated log comes back with no arrays (``partial=True`` decodes every complete
+    chunk before the cut) and every topic asked for must be in the log (``require``).
 
     Raises
     ------
     LogError
-        Not an MCAP file, corrupt before its end (a record or chunk that does not parse, a
-        chunk or data-section CRC mismatch), no or an invalid ``mission`` or
-        ``mission_status`` metadata record, an unsupported schema version, a wanted topic
-        missing or with the wrong encoding, a message lacking a field or with the wrong number
-        of sites. A *truncated* file (no footer) is not an error: ``truncated=True``.
-
-    Notes
-    -----
-    MCAP layout (mcap.dev/spec): records are ``opcode u8, length u64, body``. A chunk body is
-    ``message_start_time, message_end_time, uncompressed_size u64, uncompressed_crc u32,
-    compression (u32-prefixed string), records (u64-prefixed, compressed)``; inside, a
-    message body is ``channel_id u16, sequence u32, log_time u64, publish_time u64, data``.
-    Each chunk is followed by one message index record per channel it holds, so the reader
-    knows a chunk's channels before decompressing it. The file is read once into memory and
-    walked front to back; the summary section is never parsed.
+        See :func:`pursuit_replay.scan.read_log`.
     """
-    spath = str(path)
-    topics = tuple(topics)
-    try:
-        buf = Path(path).read_bytes()
-    except OSError as exc:
-        raise LogError(f"{spath}: cannot read the log ({exc.strerror or exc})") from None
-    if buf[: len(_MAGIC)] != _MAGIC:
-        what = "an empty file" if not buf else f"bad magic bytes {buf[:8]!r}"
-        raise LogError(f"{spath}: not an MCAP file ({what})")
-    collector = _Collector(spath, topics, None) if messages else None
-    try:
-        sc = _scan(spath, buf, set(topics), collector)
-    except (struct.error, UnicodeDecodeError, IndexError) as exc:
-        raise LogError(f"{spath}: corrupt MCAP record ({type(exc).__name__}: {exc})") from None
-    if schema.MISSION_METADATA not in sc.metadata:
-        if not sc.truncated:
-            raise LogError(
-                f"{spath}: no {schema.MISSION_METADATA!r} metadata record; this file was not "
-                "written by a recorder that follows pursuit_replay.schema"
-            )
-        config: dict[str, Any] = {}
-    else:
-        config = _decode_config(spath, sc.metadata[schema.MISSION_METADATA])
-    status, error, steps_recorded = _status_of(spath, sc.metadata.get(schema.STATUS_METADATA))
-    for sid, (name, enc, data) in sc.schemas.items():
-        _check_schema_record(spath, name, enc, data)
-    by_topic = {}
-    for cid, (topic, sid, enc) in sc.channels.items():
-        if enc != "json":
-            raise LogError(f"{spath}: topic {topic} has message encoding {enc!r}; expected 'json'")
-        if topic in schema.TOPICS and sid not in sc.schemas:
-            raise LogError(f"{spath}: topic {topic} has no schema record")
-        if topic in by_topic:
-            raise LogError(f"{spath}: topic {topic} is registered on two channels")
-        by_topic[topic] = cid
-    all_topics = tuple(t for t in schema.TOPICS if t in by_topic)
-    if collector is None or (sc.truncated and not partial):
-        return LogArrays(spath, config, status, error, sc.truncated, steps_recorded, all_topics,
-                         sc.message_count, {})
-    for t in topics:
-        if t not in by_topic:
-            if require and not sc.truncated:
-                raise LogError(f"{spath}: topic {t} is missing; the log has "
-                               f"{', '.join(all_topics) or 'no topics'}")
-            collector.raw.pop(t, None)
-    collector.n_sites = int(config["n_sites"]) if "n_sites" in config else None
-    return LogArrays(spath, config, status, error, sc.truncated, steps_recorded, all_topics,
-                     sc.message_count, collector.arrays())
+    return read_log(path, topics, messages=messages, partial=partial, require=require,
+                    limits=limits, warn=False)
 
 
 def _read_with_replay(path: str | os.PathLike, topics: Sequence[str]) -> LogArrays:
-    """The same as :func:`read_log_arrays`, through the log contract's own reader."""
+    """The same as :func:`read_log_arrays`, through :func:`pursuit_replay.replay.open_log`."""
     import warnings
 
-    from .replay import TruncatedLogWarning, open_log
+    from .replay import open_log
 
-    with warnings.catch_warnings():  # a cut log is reported as such by the caller
-        warnings.simplefilter("ignore", TruncatedLogWarning)
+    with warnings.catch_warnings():  # a cut log, a foreign topic: reported by the caller
+        warnings.simplefilter("ignore")
         log = open_log(path)
     arrays: dict[str, dict[str, np.ndarray]] = {}
     complete = log.status == "complete" and not log.truncated
@@ -659,7 +181,8 @@ def _read_with_replay(path: str | os.PathLike, topics: Sequence[str]) -> LogArra
                 arr[name] = np.asarray(ds[name].values)
             arrays[t] = arr
     return LogArrays(str(path), dict(log.config), log.status, log.error, bool(log.truncated),
-                     log.steps_recorded, tuple(log.topics), int(sum(log.message_counts.values())), arrays)
+                     log.steps_recorded, tuple(log.topics), int(sum(log.message_counts.values())),
+                     arrays, log.schema_version, log.ignored_topics)
 
 
 def read_estimates(path: str | os.PathLike, *, reader: Reader = "fast") -> xr.Dataset:
@@ -733,6 +256,7 @@ class MissionRms:
     message_count: int
     reason: LeftOutReason | None = None
     detail: str = ""
+    ignored_topics: tuple[str, ...] = ()
 
     @property
     def normalized_rms_error(self) -> np.ndarray | None:
@@ -771,31 +295,27 @@ def mission_rms(path: str | os.PathLike, *, reader: Reader = "fast") -> MissionR
         The log cannot be read (see :func:`read_log_arrays`).
     """
     log = _read(path, (TRUTH, ESTIMATE), reader)
+    ignored = log.ignored_topics
     if log.truncated or log.status != "complete":
         reason, detail = _reason_of(log)
-        return MissionRms(str(path), log.config, None, 0, log.message_count, reason, detail)
+        return MissionRms(str(path), log.config, None, 0, log.message_count, reason, detail, ignored)
     step, truth, est = _aligned(log)
-    if log.steps_recorded is not None and step.size != log.steps_recorded:
-        return MissionRms(str(path), log.config, None, int(step.size), log.message_count, "incomplete",
-                          f"mission_status says {log.steps_recorded} steps were recorded but the log "
-                          f"holds {step.size} steps of {TRUTH} and {ESTIMATE}")
     e = est["p_tilde_hat"] - truth
     rms = np.sqrt(np.mean(e * e, axis=0))
-    ident = float(log.config["identification_rms"])
-    if not np.all(np.isfinite(rms)) or not (math.isfinite(ident) and ident > 0):
+    if not np.all(np.isfinite(rms)):
         bad = [int(j) for j in np.flatnonzero(~np.isfinite(rms))]
-        detail = (f"non-finite error at sites {bad}" if bad
-                  else f"identification_rms = {ident} is not a positive number")
         return MissionRms(str(path), log.config, None, int(step.size), log.message_count,
-                          "non-finite", detail)
-    return MissionRms(str(path), log.config, rms, int(step.size), log.message_count)
+                          "non-finite", f"non-finite estimation error at sites {bad} (a null "
+                          "p̃ or p̃ˆ)", ignored)
+    return MissionRms(str(path), log.config, rms, int(step.size), log.message_count,
+                      ignored_topics=ignored)
 
 
 def _score(args: tuple[str, Reader]) -> MissionRms:
     path, reader = args
     try:
         return mission_rms(path, reader=reader)
-    except LogError as exc:
+    except LogError as exc:  # the same one-line reason ``info`` prints for this log
         detail = str(exc)
         if detail.startswith(f"{path}: "):
             detail = detail[len(path) + 2:]
@@ -809,19 +329,23 @@ def _score(args: tuple[str, Reader]) -> MissionRms:
 
 @dataclass(frozen=True)
 class LeftOut:
-    """A log that was not averaged in, and why."""
+    """A log that was not averaged in, and why.
+
+    ``reason`` is one line: for an unreadable log, exactly the error ``pursuit-replay info``
+    prints for it (after the path); ``category`` sorts the reasons in one word.
+    """
 
     path: str
-    reason: LeftOutReason
-    detail: str
+    category: LeftOutReason
+    reason: str
     dataset: str | None = None
     controller: str | None = None
     r_phi_scaled: float | None = None
     instance: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": "left_out", "path": self.path, "reason": self.reason, "detail": self.detail,
-                "dataset": self.dataset, "controller": self.controller,
+        return {"kind": "left_out", "path": self.path, "category": self.category,
+                "reason": self.reason, "dataset": self.dataset, "controller": self.controller,
                 "r_phi_scaled": self.r_phi_scaled, "instance": self.instance}
 
 
@@ -897,6 +421,8 @@ class Analysis:
         Logs examined.
     n_messages : int
         Messages in all examined logs (all topics), for throughput figures.
+    ignored_topics : dict
+        Topics outside the schema found in the logs (ignored), with the number of logs each.
     """
 
     errors: xr.Dataset
@@ -905,6 +431,7 @@ class Analysis:
     left_out: tuple[LeftOut, ...]
     n_logs: int
     n_messages: int
+    ignored_topics: dict[str, int] = field(default_factory=dict)
 
     def to_rows(self) -> list[dict[str, Any]]:
         """The summary table as rows (only cells with at least one mission)."""
@@ -978,7 +505,7 @@ class Analysis:
         if not self.left_out:
             return f"Logs: {used} of {self.n_logs} used, none left out."
         out = [f"Logs: {used} of {self.n_logs} used; left out (never averaged in):"]
-        out += [f"- {lo.path}: {lo.reason} — {lo.detail}" for lo in self.left_out]
+        out += [f"- {lo.path}: {lo.category}: {lo.reason}" for lo in self.left_out]
         return "\n".join(out)
 
 
@@ -1086,6 +613,10 @@ def _assemble(results: Sequence[MissionRms]) -> Analysis:
         else:
             left.append(_left_out(r, r.reason, r.detail))
     n_messages = int(sum(r.message_count for r in results))
+    ignored: dict[str, int] = {}
+    for r in results:
+        for t in r.ignored_topics:
+            ignored[t] = ignored.get(t, 0) + 1
     if not good:
         why = "; ".join(f"{lo.path}: {lo.reason}" for lo in left[:5])
         raise LogError(f"none of the {len(results)} logs is usable ({why}{' ...' if len(left) > 5 else ''})")
@@ -1157,7 +688,8 @@ def _assemble(results: Sequence[MissionRms]) -> Analysis:
     )
     summary = summarize(errors)
     crossovers = find_crossovers(summary)
-    return Analysis(errors, summary, tuple(crossovers), tuple(left), len(results), n_messages)
+    return Analysis(errors, summary, tuple(crossovers), tuple(left), len(results), n_messages,
+                    dict(sorted(ignored.items())))
 
 
 def _left_out(r: MissionRms, reason: LeftOutReason, detail: str) -> LeftOut:
@@ -1289,91 +821,3 @@ def find_crossovers(
                                      clear))
     out.sort(key=lambda c: (not c.main, c.dataset, c.r_phi_scaled))
     return out
-
-
-# --------------------------------------------------------------------------------------------
-# Benchmark
-# --------------------------------------------------------------------------------------------
-
-
-def bare_mcap_read(paths: Iterable[str | os.PathLike], *, decoder: Literal["json", "orjson"] = "json") -> int:
-    """The baseline: read every message of every log with mcap's reader and decode its JSON.
-
-    ``mcap.reader.make_reader(f).iter_messages()`` then ``json.loads(message.data)`` (or
-    ``orjson.loads``) on each, nothing kept. Returns the number of messages.
-    """
-    from mcap.reader import make_reader
-
-    loads = json.loads if decoder == "json" else orjson.loads
-    n = 0
-    for p in paths:
-        with open(p, "rb") as f:
-            for _s, _c, m in make_reader(f).iter_messages():
-                loads(m.data)
-                n += 1
-    return n
-
-
-@dataclass(frozen=True)
-class AnalysisBench:
-    """Throughput of :func:`analyze_logs` beside a bare mcap read-and-decode of the same logs.
-
-    Both rates count every message of the logs (all topics), so they compare directly:
-    ``ratio = analyze_msgs_per_s / bare_mcap_msgs_per_s`` (the issue asks ≥ 0.8).
-    """
-
-    n_logs: int
-    n_messages: int
-    analyze_s: float
-    bare_mcap_s: float
-    bare_mcap_orjson_s: float
-    workers: int
-    reader: str
-
-    @property
-    def analyze_msgs_per_s(self) -> float:
-        return self.n_messages / self.analyze_s
-
-    @property
-    def bare_mcap_msgs_per_s(self) -> float:
-        return self.n_messages / self.bare_mcap_s
-
-    @property
-    def ratio(self) -> float:
-        return self.analyze_msgs_per_s / self.bare_mcap_msgs_per_s
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"n_logs": self.n_logs, "n_messages": self.n_messages, "workers": self.workers,
-                "reader": self.reader, "analyze_s": self.analyze_s, "bare_mcap_s": self.bare_mcap_s,
-                "bare_mcap_orjson_s": self.bare_mcap_orjson_s,
-                "analyze_msgs_per_s": self.analyze_msgs_per_s,
-                "bare_mcap_msgs_per_s": self.bare_mcap_msgs_per_s,
-                "bare_mcap_orjson_msgs_per_s": self.n_messages / self.bare_mcap_orjson_s,
-                "ratio": self.ratio}
-
-
-def bench_analysis(
-    paths: str | os.PathLike | Iterable[str | os.PathLike],
-    *,
-    workers: int = 1,
-    reader: Reader = "fast",
-    repeat: int = 1,
-) -> AnalysisBench:
-    """Time :func:`analyze_logs` and :func:`bare_mcap_read` on the same logs (best of ``repeat``).
-
-    The bare read is single-process; compare it with ``workers=1``.
-    """
-    files = [str(p) for p in collect_logs(paths)]
-
-    def best(fn: Any) -> tuple[float, Any]:
-        times, out = [], None
-        for _ in range(max(1, repeat)):
-            t0 = time.perf_counter()
-            out = fn()
-            times.append(time.perf_counter() - t0)
-        return min(times), out
-
-    t_an, an = best(lambda: analyze_logs(files, workers=workers, reader=reader))
-    t_bare, n = best(lambda: bare_mcap_read(files))
-    t_or, _ = best(lambda: bare_mcap_read(files, decoder="orjson"))
-    return AnalysisBench(len(files), int(n), t_an, t_bare, t_or, workers, reader)

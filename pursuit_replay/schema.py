@@ -36,8 +36,11 @@ version it does not know.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
+
+from .errors import LogError
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -57,6 +60,19 @@ __all__ = [
     "schema_name",
     "schema_bytes",
     "step_to_ns",
+    "MAX_SITES",
+    "FIELD_MINIMUM",
+    "CONFIG_RULES",
+    "check_version",
+    "decode_config",
+    "check_config",
+    "decode_status",
+    "check_status",
+    "topic_of_schema",
+    "check_schema_record",
+    "check_channel",
+    "decode_messages",
+    "topic_arrays",
 ]
 
 SCHEMA_VERSION = "1"
@@ -291,3 +307,444 @@ def schema_bytes(topic: str) -> bytes:
 def step_to_ns(step: int, dt_s: float) -> int:
     """Log time of a step: mission time in integer nanoseconds (no wall clock, ever)."""
     return int(round(step * dt_s * 1e9))
+
+
+# ------------------------------------------------------------------------------------------------
+# The contract's checks. Pure functions: every reader (replay, analysis, export, info, resume)
+# calls these, so a value outside the contract gives the same LogError, naming the field,
+# whichever command reads the log. ``source`` (the file) prefixes each message.
+
+#: Largest ``n_sites`` a reader accepts: sites are allocated per message, and no fleet of the
+#: paper (8 vehicles) or a sweep comes near it.
+MAX_SITES = 100_000
+
+#: Smallest value of a per-site number field, where the contract bounds it.
+FIELD_MINIMUM: dict[tuple[str, str], float] = {("/frontal_points/estimate", "p_tilde_std"): 0.0}
+
+_NONE = type(None)
+_NUMBER_TYPES = frozenset({int, float})
+_NULLABLE_NUMBER_TYPES = frozenset({int, float, _NONE})
+_BOOLEAN_TYPES = frozenset({bool})
+
+
+def _fail(source: str, message: str) -> LogError:
+    return LogError(f"{source}: {message}" if source else message)
+
+
+def _describe(value: object) -> str:
+    kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "an array", dict: "an object", _NONE: "null"}.get(type(value), type(value).__name__)
+    text = repr(value)
+    return f"{kind} ({text[:37] + '...' if len(text) > 40 else text})"
+
+
+def _is_number(v: object) -> bool:
+    return type(v) in _NUMBER_TYPES
+
+
+def _finite(v: object) -> bool:
+    import math
+
+    return _is_number(v) and math.isfinite(v)  # type: ignore[arg-type]
+
+
+def _rule_str(v: Any) -> str | None:
+    return None if isinstance(v, str) and v.strip() else "must be a non-empty string"
+
+
+def _rule_opt_str(v: Any) -> str | None:
+    return None if v is None or isinstance(v, str) else "must be a string or null"
+
+
+def _rule_int(minimum: int) -> Any:
+    def rule(v: Any) -> str | None:
+        if type(v) is not int:
+            return f"must be an integer (at least {minimum})"
+        return None if v >= minimum else f"must be at least {minimum}"
+    return rule
+
+
+def _rule_number(*, minimum: float = 0.0, strict: bool = False, nullable: bool = False) -> Any:
+    def rule(v: Any) -> str | None:
+        if v is None and nullable:
+            return None
+        bound = f"{'>' if strict else '≥'} {minimum:g}"
+        if not _finite(v):
+            return f"must be a finite number {bound}" + (" or null" if nullable else "")
+        return None if (v > minimum if strict else v >= minimum) else f"must be {bound}"
+    return rule
+
+
+def _rule_probabilities(v: Any) -> str | None:
+    if v is None:
+        return None
+    if not isinstance(v, list) or not all(_finite(p) and 0.0 <= p <= 1.0 for p in v):
+        return "must be a list of success probabilities in [0, 1]"
+    return None
+
+
+def _rule_dict(v: Any) -> str | None:
+    return None if isinstance(v, dict) else "must be an object"
+
+
+def _rule_version(v: Any) -> str | None:
+    return None if isinstance(v, str) else "must be a string"
+
+
+def _rule_start_time(v: Any) -> str | None:
+    from datetime import datetime, timedelta
+
+    if not isinstance(v, str):
+        return "must be an ISO-8601 UTC date and time string"
+    try:
+        t = datetime.fromisoformat(v)
+    except ValueError:
+        return "must be an ISO-8601 UTC date and time, e.g. 2014-06-01T00:00:00Z"
+    if t.tzinfo is None or t.utcoffset() != timedelta(0):
+        return "must be in UTC (end it with Z or +00:00)"
+    return None
+
+
+#: How each configuration key's value is checked (keys absent here are kept unchecked, so a
+#: newer producer's extra keys read fine). Required keys are :data:`REQUIRED_CONFIG`.
+CONFIG_RULES: dict[str, Any] = {
+    "schema_version": _rule_version,
+    "package_version": _rule_opt_str,
+    "dataset": _rule_str,
+    "instance": _rule_int(0),
+    "controller": _rule_str,
+    "channel": _rule_str,
+    "n_sites": _rule_int(1),
+    "n_steps": _rule_int(1),
+    "dt_s": _rule_number(strict=True),
+    "alpha": _rule_probabilities,
+    "beta": _rule_probabilities,
+    "r_phi": _rule_number(),
+    "r_phi_scaled": _rule_number(),
+    "r_q": _rule_number(),
+    "q_q": _rule_number(),
+    "vehicle_u_max": _rule_number(strict=True, nullable=True),
+    "mean_abs_G": _rule_number(nullable=True),
+    "identification_rms": _rule_number(strict=True),
+    "seeds": _rule_dict,
+    "length_units": _rule_opt_str,
+    "scalar_name": _rule_opt_str,
+    "scalar_units": _rule_opt_str,
+    "start_time": _rule_start_time,
+}
+
+
+def check_version(version: object, where: str, *, source: str = "") -> None:
+    """Raise unless ``version`` is one of :data:`SUPPORTED_SCHEMA_VERSIONS`."""
+    if not isinstance(version, str) or version not in SUPPORTED_SCHEMA_VERSIONS:
+        known = ", ".join(sorted(SUPPORTED_SCHEMA_VERSIONS))
+        raise _fail(source, f"{where} has schema version {version!r}, which this reader does not "
+                            f"know (it reads version {known}); upgrade pursuit_replay or "
+                            "re-record the mission")
+
+
+def decode_config(
+    raw: Mapping[str, str] | None, *, source: str = "", truncated: bool = False
+) -> dict[str, Any]:
+    """Decode and check the ``mission`` metadata record (every value JSON).
+
+    Raises
+    ------
+    LogError
+        The record is missing, a value is not JSON, the schema version is unknown, a required
+        key is missing, or a value breaks its rule in :data:`CONFIG_RULES` (named).
+    """
+    import orjson
+
+    if raw is None:
+        cut = " (the file was cut before it)" if truncated else ""
+        raise _fail(source, f"no {MISSION_METADATA!r} metadata record{cut}; this file is not a "
+                            "mission log of pursuit_replay.schema")
+    config: dict[str, Any] = {}
+    for key, value in raw.items():
+        try:
+            config[key] = orjson.loads(value)
+        except orjson.JSONDecodeError as exc:
+            raise _fail(source, f"mission metadata {key!r} is not JSON ({value[:40]!r}): {exc}") from None
+    if "schema_version" not in config:
+        raise _fail(source, "mission metadata has no schema_version")
+    check_version(config["schema_version"], "the mission metadata", source=source)
+    check_config(config, source=source)
+    return config
+
+
+def check_config(config: Mapping[str, Any], *, source: str = "") -> None:
+    """Check a decoded configuration against :data:`REQUIRED_CONFIG` and :data:`CONFIG_RULES`."""
+    missing = [k for k in REQUIRED_CONFIG if k not in config]
+    if missing:
+        raise _fail(source, f"mission metadata lacks required key(s) {', '.join(missing)}")
+    for key, rule in CONFIG_RULES.items():
+        if key in config:
+            why = rule(config[key])
+            if why is not None:
+                raise _fail(source, f"mission metadata {key} = {_describe(config[key])} {why}")
+    n = config["n_sites"]
+    if n > MAX_SITES:
+        raise _fail(source, f"mission metadata n_sites = {n} is more than the {MAX_SITES} sites "
+                            "a reader accepts")
+    for key in ("alpha", "beta"):
+        vec = config.get(key)
+        if vec is not None and len(vec) != n:
+            raise _fail(source, f"mission metadata {key} has {len(vec)} values but n_sites = {n}")
+
+
+def decode_status(
+    raw: Mapping[str, str] | None, *, source: str = ""
+) -> tuple[Status, str | None, int | None]:
+    """Decode the ``mission_status`` record: ``(status, error, steps_recorded)``.
+
+    No record gives ``("incomplete", None, None)`` (the producer died before closing the log).
+    An empty error text reads as None.
+    """
+    import orjson
+
+    if raw is None:
+        return "incomplete", None, None
+    values: dict[str, Any] = {}
+    for key in ("status", "error", "steps_recorded"):
+        if key not in raw:
+            if key == "status":
+                raise _fail(source, f"{STATUS_METADATA!r} metadata has no status")
+            values[key] = None
+            continue
+        try:
+            values[key] = orjson.loads(raw[key])
+        except orjson.JSONDecodeError as exc:
+            raise _fail(source, f"{STATUS_METADATA} {key!r} is not JSON ({raw[key][:40]!r}): {exc}") from None
+    status, error, steps = values["status"], values["error"], values["steps_recorded"]
+    if status not in ("complete", "failed") or type(status) is not str:
+        raise _fail(source, f"{STATUS_METADATA} status = {_describe(status)} must be "
+                            "'complete' or 'failed'")
+    if error is not None and not isinstance(error, str):
+        raise _fail(source, f"{STATUS_METADATA} error = {_describe(error)} must be a string or null")
+    if steps is not None and (type(steps) is not int or steps < 0):
+        raise _fail(source, f"{STATUS_METADATA} steps_recorded = {_describe(steps)} must be a "
+                            "non-negative integer or null")
+    return status, (error or None), steps
+
+
+def check_status(
+    status: Status, steps_recorded: int | None, config: Mapping[str, Any], *, source: str = ""
+) -> None:
+    """The status must agree with the configuration: a complete mission recorded ``n_steps``
+    steps; no mission recorded more."""
+    n_steps = config["n_steps"]
+    if steps_recorded is None:
+        return
+    if steps_recorded > n_steps:
+        raise _fail(source, f"{STATUS_METADATA} steps_recorded = {steps_recorded} is more than "
+                            f"n_steps = {n_steps}")
+    if status == "complete" and steps_recorded != n_steps:
+        raise _fail(source, f"{STATUS_METADATA} says complete with steps_recorded = "
+                            f"{steps_recorded} of n_steps = {n_steps}")
+
+
+def topic_of_schema(name: str) -> str | None:
+    """The topic whose schema title ``name`` carries (``pursuit_replay.<Title>@<v>``), else None."""
+    base = name.rpartition("@")[0] if "@" in name else name
+    if not base.startswith("pursuit_replay."):
+        return None
+    title = base[len("pursuit_replay."):]
+    return next((t.topic for t in _TOPIC_LIST if t.title == title), None)
+
+
+def check_schema_record(topic: str, name: str, encoding: str, data: bytes, *, source: str = "") -> None:
+    """Check the schema record a channel of pursuit topic ``topic`` uses: JSON Schema encoding,
+    the topic's own schema name, a supported version in the name and in ``x-schema-version``."""
+    import orjson
+
+    if encoding != "jsonschema":
+        raise _fail(source, f"schema {name!r} of topic {topic} has encoding {encoding!r}; "
+                            "expected 'jsonschema'")
+    base, sep, version = name.rpartition("@")
+    want = f"pursuit_replay.{TOPICS[topic].title}"
+    if not sep or base != want:
+        raise _fail(source, f"topic {topic} uses schema {name!r}; expected {want}@<version>")
+    check_version(version, f"schema {base}", source=source)
+    try:
+        doc = orjson.loads(data)
+    except orjson.JSONDecodeError as exc:
+        raise _fail(source, f"schema {name!r} is not valid JSON: {exc}") from None
+    if not isinstance(doc, dict) or "x-schema-version" not in doc:
+        raise _fail(source, f"JSON Schema {name!r} has no x-schema-version")
+    check_version(doc["x-schema-version"], f"JSON Schema {base}", source=source)
+
+
+def check_channel(
+    topic: str,
+    message_encoding: str,
+    schema_record: tuple[str, str, bytes] | None,
+    *,
+    source: str = "",
+) -> bool:
+    """Check one channel. True: a topic of this schema, checked; False: a foreign topic (any
+    schema, any encoding), to be ignored with a warning."""
+    if topic not in TOPICS:
+        return False
+    if message_encoding != "json":
+        raise _fail(source, f"topic {topic} has message encoding {message_encoding!r}; expected 'json'")
+    if schema_record is None:
+        raise _fail(source, f"topic {topic} has no schema record")
+    check_schema_record(topic, *schema_record, source=source)
+    return True
+
+
+def decode_messages(topic: str, payloads: Sequence[Any], *, source: str = "") -> list[dict]:
+    """JSON-decode the payloads of one topic; each must be a JSON object."""
+    import orjson
+
+    try:
+        if payloads and sum(len(p) for p in payloads[:4]) > 4 * 65536:
+            msgs = [orjson.loads(p) for p in payloads]  # big messages (/field): no joined copy
+        else:
+            msgs = orjson.loads(b"[" + b",".join(payloads) + b"]")
+    except orjson.JSONDecodeError:
+        for i, p in enumerate(payloads):
+            try:
+                orjson.loads(p)
+            except orjson.JSONDecodeError as exc:
+                raise _fail(source, f"topic {topic}: message {i} is not valid JSON: {exc}") from None
+        raise _fail(source, f"topic {topic}: the messages are not valid JSON") from None
+    if set(map(type, msgs)) - {dict}:
+        i = next(i for i, m in enumerate(msgs) if type(m) is not dict)
+        raise _fail(source, f"topic {topic}: message {i} is {_describe(msgs[i])}, not a JSON object")
+    return msgs
+
+
+def _column(topic: str, msgs: list[dict], name: str, steps: Sequence[Any], source: str) -> list:
+    try:
+        return [m[name] for m in msgs]
+    except KeyError:
+        i = next(i for i, m in enumerate(msgs) if name not in m)
+        raise _fail(source, f"topic {topic}: the message at step {steps[i]} lacks field {name!r}") from None
+
+
+def _check_elements(topic: str, name: str, values: list, allowed: frozenset, what: str,
+                    steps: Sequence[Any], source: str, depth: int) -> None:
+    from itertools import chain
+
+    flat: Any = values
+    for _ in range(depth):
+        flat = chain.from_iterable(flat)
+    if set(map(type, flat)) <= allowed:
+        return
+    for i, row in enumerate(values):
+        items = [row] if depth == 1 else row
+        for r in items:
+            for j, v in enumerate(r):
+                if type(v) not in allowed:
+                    raise _fail(source, f"topic {topic}: field {name!r} at step {steps[i]}, "
+                                        f"index {j}: {_describe(v)} is not {what}")
+
+
+def _check_rows(topic: str, name: str, values: list, length: int, steps: Sequence[Any],
+                source: str, what: str) -> None:
+    if set(map(type, values)) != {list}:
+        i = next(i for i, v in enumerate(values) if type(v) is not list)
+        raise _fail(source, f"topic {topic}: field {name!r} at step {steps[i]} is "
+                            f"{_describe(values[i])}, not an array of {what}")
+    if set(map(len, values)) != {length}:
+        i = next(i for i, v in enumerate(values) if len(v) != length)
+        raise _fail(source, f"topic {topic}: field {name!r} at step {steps[i]} has "
+                            f"{len(values[i])} values; expected {what}")
+
+
+def _as_array(topic: str, name: str, values: list, dtype: Any, source: str) -> Any:
+    import numpy as np
+
+    try:
+        a = np.array(values, dtype=dtype)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise _fail(source, f"topic {topic}: field {name!r} is not a regular array ({exc})") from None
+    if a.dtype.kind == "f" and np.isinf(a).any():
+        raise _fail(source, f"topic {topic}: field {name!r} holds an infinity")
+    return a
+
+
+def topic_arrays(
+    topic: str, log_times: Any, payloads: Sequence[Any], *, n_sites: int, source: str = ""
+) -> dict[str, Any]:
+    """Decode one topic's messages (ordered by log time) and check every value.
+
+    Returns ``{"step", "log_time_ns", <fields>}`` as arrays. Checks: each message a JSON object
+    with every field; ``step`` a whole number ≥ 0, strictly increasing with log time; per-site
+    fields arrays of exactly ``n_sites`` values; numbers JSON numbers (never booleans or
+    strings; null only where the field is nullable, read as NaN); booleans JSON booleans;
+    bounded fields within their bounds (:data:`FIELD_MINIMUM`); the ``/field`` grid fixed.
+    """
+    import numpy as np
+
+    spec = TOPICS[topic]
+    msgs = decode_messages(topic, payloads, source=source)
+    m = len(msgs)
+    out: dict[str, Any] = {"log_time_ns": np.asarray(log_times, dtype=np.int64)}
+    idx = list(range(m))
+    steps = _column(topic, msgs, "step", idx, source)
+    if set(map(type, steps)) - {int}:
+        i = next(i for i, s in enumerate(steps) if type(s) is not int)
+        raise _fail(source, f"topic {topic}: message {i} has step = {_describe(steps[i])}; a step "
+                            "is a whole number")
+    st = np.array(steps, dtype=np.int64) if m else np.empty(0, np.int64)
+    if m and st.min() < 0:
+        raise _fail(source, f"topic {topic}: step {int(st.min())} is negative")
+    if m > 1 and np.any(np.diff(st) <= 0):
+        k = int(np.flatnonzero(np.diff(st) <= 0)[0])
+        raise _fail(source, f"topic {topic}: step {int(st[k + 1])} follows step {int(st[k])} in log "
+                            "time; steps must increase with log time, one message per step")
+    out["step"] = st
+    if topic == "/field":
+        for f in spec.fields[:2]:
+            values = _column(topic, msgs, f.name, steps, source)
+            if not m:
+                out[f.name] = np.empty(0)
+                continue
+            first = values[0]
+            if type(first) is not list:
+                raise _fail(source, f"topic {topic}: grid axis {f.name!r} is {_describe(first)}, "
+                                    "not an array of numbers")
+            _check_elements(topic, f.name, [first], _NUMBER_TYPES, "a number", steps, source, 1)
+            moved = next((i for i, v in enumerate(values) if v != first), None)
+            if moved is not None:
+                raise _fail(source, f"topic {topic}: grid axis {f.name!r} changes at step "
+                                    f"{steps[moved]}; the grid must be fixed for the whole log")
+            out[f.name] = _as_array(topic, f.name, first, np.float64, source)
+        nx, ny = out["x"].size, out["y"].size
+        values = _column(topic, msgs, "phi", steps, source)
+        if not m:
+            out["phi"] = np.empty((0, 0, 0))
+            return out
+        _check_rows(topic, "phi", values, ny, steps, source, f"ny = {ny} rows")
+        for i, rows in enumerate(values):
+            _check_rows(topic, "phi", rows, nx, [steps[i]] * ny, source, f"nx = {nx} values per row")
+        _check_elements(topic, "phi", values, _NULLABLE_NUMBER_TYPES, "a number or null", steps,
+                        source, 2)
+        out["phi"] = _as_array(topic, "phi", values, np.float64, source)
+        return out
+    for f in spec.fields:
+        values = _column(topic, msgs, f.name, steps, source)
+        if f.kind == "boolean":
+            allowed, what, dtype = _BOOLEAN_TYPES, "a boolean", np.bool_
+        elif f.kind == "integer":
+            allowed, what, dtype = frozenset({int}), "an integer", np.int64
+        else:
+            allowed = _NULLABLE_NUMBER_TYPES if f.nullable else _NUMBER_TYPES
+            what, dtype = ("a number or null" if f.nullable else "a number"), np.float64
+        if not m:
+            out[f.name] = np.empty((0, n_sites), dtype)
+            continue
+        _check_rows(topic, f.name, values, n_sites, steps, source,
+                    f"one value per site (n_sites = {n_sites})")
+        _check_elements(topic, f.name, values, allowed, what, steps, source, 1)
+        a = _as_array(topic, f.name, values, dtype, source)
+        low = FIELD_MINIMUM.get((topic, f.name))
+        if low is not None and np.any(a < low):
+            i, j = (int(v[0]) for v in np.nonzero(a < low))
+            raise _fail(source, f"topic {topic}: field {f.name!r} at step {steps[i]}, index {j}: "
+                                f"{float(a[i, j])!r} is below its minimum {low:g}")
+        out[f.name] = a
+    return out

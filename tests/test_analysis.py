@@ -91,7 +91,8 @@ def write_without_status(path: Path, cfg: dict) -> Path:
             w.add_message(ids["/frontal_points/truth"], ns,
                           json.dumps({"step": t, "p_tilde": p, "x": p, "y": p}).encode(), ns)
             w.add_message(ids["/frontal_points/estimate"], ns,
-                          json.dumps({"step": t, "p_tilde_hat": p, "p_tilde_std": p}).encode(), ns)
+                          json.dumps({"step": t, "p_tilde_hat": p,
+                                      "p_tilde_std": [abs(v) for v in p]}).encode(), ns)
         w.finish()
     return path
 
@@ -178,11 +179,11 @@ def test_failed_truncated_incomplete_duplicate_and_corrupt_are_left_out(tmp_path
     (tmp_path / "junk.mcap").write_bytes(b"not a log at all")
 
     res = an.analyze_logs(tmp_path)
-    reasons = {Path(lo.path).name: lo.reason for lo in res.left_out}
+    reasons = {Path(lo.path).name: lo.category for lo in res.left_out}
     assert reasons == {"failed.mcap": "failed", "cut.mcap": "truncated", "nostatus.mcap": "incomplete",
                        "zdup.mcap": "duplicate", "junk.mcap": "unreadable"}
-    failed = next(lo for lo in res.left_out if lo.reason == "failed")
-    assert "simulated divergence" in failed.detail and failed.instance == 1
+    failed = next(lo for lo in res.left_out if lo.category == "failed")
+    assert "simulated divergence" in failed.reason and failed.instance == 1
     assert res.n_logs == 6
     rows = res.to_rows()
     assert len(rows) == 1 and rows[0]["n_missions"] == 1
@@ -191,16 +192,16 @@ def test_failed_truncated_incomplete_duplicate_and_corrupt_are_left_out(tmp_path
     for name in reasons:
         assert name in text
     assert str(good) not in {lo.path for lo in res.left_out}
-    assert str(good) in next(lo.detail for lo in res.left_out if lo.reason == "duplicate")
+    assert str(good) in next(lo.reason for lo in res.left_out if lo.category == "duplicate")
 
 
 def test_fixtures_corrupt_wrong_version_and_not_mcap_are_unreadable():
     res = an.analyze_logs(FIXTURES)
-    reasons = {Path(lo.path).name: lo.reason for lo in res.left_out}
+    reasons = {Path(lo.path).name: lo.category for lo in res.left_out}
     assert reasons == {"corrupt.mcap": "unreadable", "not_mcap.mcap": "unreadable",
                        "wrong_version.mcap": "unreadable", "truncated.mcap": "truncated"}
-    assert "999" in next(lo.detail for lo in res.left_out if "wrong_version" in lo.path)
-    assert "CRC" in next(lo.detail for lo in res.left_out if "corrupt" in lo.path)
+    assert "999" in next(lo.reason for lo in res.left_out if "wrong_version" in lo.path)
+    assert "CRC" in next(lo.reason for lo in res.left_out if "corrupt" in lo.path)
 
 
 def test_no_usable_log_and_missing_path_raise(tmp_path):
@@ -395,7 +396,7 @@ def test_cli_json(sweep_dir, capsys):
         assert {"dataset", "controller", "r_phi_scaled", "normalized_rms_error", "n_missions"} <= r.keys()
     lb = next(r for r in summary if r["controller"] == "lower-bound" and r["r_phi_scaled"] == 0.1)
     assert lb["normalized_rms_error"] == pytest.approx(0.05, rel=1e-12) and lb["n_missions"] == 1
-    assert [r["reason"] for r in rows if r["kind"] == "left_out"] == ["failed"]
+    assert [r["category"] for r in rows if r["kind"] == "left_out"] == ["failed"]
     cross = [r for r in rows if r["kind"] == "crossover"]
     assert [(c["controller"], c["other"]) for c in cross] == [("all-or-none", "loners")]
     assert "1 of 7 logs left out" in out.err
@@ -417,14 +418,6 @@ def test_cli_csv_and_markdown(sweep_dir, capsys):
 def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert main(["analyze", str(tmp_path / "missing")]) == 2
     assert "no such file" in capsys.readouterr().err
-
-
-def test_bench_analysis_counts_every_message(tmp_path):
-    write_log(tmp_path / "a.mcap", config(), const(0.1))
-    b = an.bench_analysis(tmp_path)
-    assert b.n_messages == 2 * T == an.bare_mcap_read([tmp_path / "a.mcap"])
-    assert b.analyze_msgs_per_s > 0 and b.bare_mcap_msgs_per_s > 0
-    assert set(b.to_dict()) >= {"analyze_msgs_per_s", "bare_mcap_msgs_per_s", "ratio"}
 
 
 def test_crossover_flags_differences_within_the_intervals():

@@ -249,7 +249,7 @@ def test_corrupt_fixture_fails_its_crc(golden_bytes, golden_layout):
     assert len(corrupt) == len(golden_bytes) and len(diff) == 1  # golden with one byte changed
     assert bin(golden_bytes[diff[0]] ^ corrupt[diff[0]]).count("1") == 1  # ... by one bit
     assert any(start < diff[0] < start + length for start, length, _ in golden_layout["chunks"])
-    with pytest.raises(LogError, match=r"corrupt.mcap: corrupt MCAP .*crc validation failed"):
+    with pytest.raises(LogError, match=r"corrupt.mcap: corrupt MCAP: the chunk at byte \d+ fails its CRC check"):
         open_log(FIXTURES / "corrupt.mcap")
 
 

@@ -1,0 +1,807 @@
+"""The one MCAP scan core of the consumer side, and the contract reader built on it (DESIGN.md).
+
+Every reader of a mission log — :func:`pursuit_replay.replay.open_log` (xarray), the analyzer
+of the paper's Fig. 10 statistics (§6.2.2), the Rerun exporter, ``info`` and the resume of
+``record``/``sweep`` — goes through this module, so a log reads the same whichever command
+opens it.
+
+Two layers:
+
+* :func:`scan_mcap` walks any valid MCAP file (mcap.dev/spec): chunked or not, with or without
+  a summary, message indexes or CRCs, any chunk size, ``zstd``/``lz4``/uncompressed chunks,
+  records padded past their known fields, private opcodes, Schema and Channel records in any
+  chunk (including chunks whose messages are all on unwanted channels) and messages in any file
+  order. It keeps the messages of the topics asked for and hands them back ordered by log time,
+  then file order. A file cut short (a crash, a full disk) reads as ``truncated`` with every
+  complete chunk kept; a failed CRC (chunk, data section, summary, attachment) or a record that
+  does not parse before the end is corruption (:class:`~pursuit_replay.errors.LogError`).
+* :func:`read_log` applies the log contract: it decodes and checks the configuration, the
+  status, every channel of the pursuit schema and the values of the messages it decodes, all
+  with the pure functions of :mod:`pursuit_replay.schema`, and returns plain arrays
+  (:class:`LogArrays`). :func:`log_status` is its cheap form for resume (no message decoded).
+
+Bounded resources (:class:`ScanLimits`). Only regular files are read (a FIFO, a device or a
+directory is refused before any read, so nothing blocks); a declared chunk size above the cap or
+the file's own bounds is refused before allocating; decompression is streamed and stops at the
+declared size; the total decompressed bytes per file and the records inside chunks that carry
+nothing (neither message nor definition) are capped. Array sizes from the metadata are never
+allocated before the data confirm them.
+
+Why our own parser, not mcap's. mcap's public readers build one Python object per record:
+on a 176-step mission log (1,584 messages in 176 chunks) ``NonSeekingReader.iter_messages`` plus
+``json.loads`` reads about 50k msgs/s here, and its ``StreamReader`` alone (no JSON) about
+120k msgs/s, while a Fig. 10 analysis needs two of the nine topics decoded. Walking the records
+with ``struct.unpack_from`` on the decompressed chunk, keeping zero-copy views of the wanted
+payloads and decoding them with one ``orjson`` call per topic, analyzes the same logs at about
+6× the bare mcap read + JSON decode (``benchmarks/bench_read.py`` prints both in one run). mcap's
+public ``Writer`` and readers remain the reference the tests hold this parser against.
+
+Nothing in a log is executed: messages and metadata are JSON, attachments are bytes.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import struct
+import warnings
+import zlib
+from collections.abc import Collection, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import schema
+from .errors import LogError
+
+__all__ = [
+    "ScanLimits",
+    "DEFAULT_LIMITS",
+    "SchemaRecord",
+    "ChannelRecord",
+    "McapScan",
+    "LogArrays",
+    "LogStatus",
+    "TruncatedLogWarning",
+    "ForeignTopicWarning",
+    "scan_mcap",
+    "read_log",
+    "log_status",
+]
+
+MAGIC = b"\x89MCAP0\r\n"
+_FOOTER_LENGTH = 1 + 8 + 8 + 8 + 4  # opcode, record length, summary_start, offset_start, crc
+
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x09, 0x0C, 0x0F
+
+_REC = struct.Struct("<BQ")  # opcode, record length
+_MSG = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
+_MSG_HEADER = 2 + 4 + 8 + 8
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
+_SCHEMA_CHANNEL = struct.Struct("<HH")
+
+_MiB = 1 << 20
+_UNDEFINED: Any = object()
+
+
+class TruncatedLogWarning(UserWarning):
+    """A log ends before its footer: it was cut (crash, full disk); complete messages are kept."""
+
+
+class ForeignTopicWarning(UserWarning):
+    """A log carries topics outside the pursuit schema; they are ignored."""
+
+
+@dataclass(frozen=True)
+class ScanLimits:
+    """Caps on what one log may make a reader allocate or do.
+
+    Attributes
+    ----------
+    max_file_bytes : int
+        Largest file read (it is read whole).
+    max_chunk_bytes : int
+        Largest declared uncompressed size of one chunk.
+    max_decompressed_bytes : int
+        Total uncompressed bytes of all chunks of one file.
+    max_idle_records : int
+        Records inside chunks that are neither messages nor schema/channel definitions
+        (padding, private opcodes): a real log holds none; a crafted one can hold millions.
+    """
+
+    max_file_bytes: int = 16 * 1024 * _MiB
+    max_chunk_bytes: int = 512 * _MiB
+    max_decompressed_bytes: int = 32 * 1024 * _MiB
+    max_idle_records: int = 100_000
+
+    def __post_init__(self) -> None:
+        for name in ("max_file_bytes", "max_chunk_bytes", "max_decompressed_bytes",
+                     "max_idle_records"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ScanLimits.{name} must be a positive integer, not {value!r}")
+
+
+DEFAULT_LIMITS = ScanLimits()
+
+
+@dataclass(frozen=True)
+class SchemaRecord:
+    id: int
+    name: str
+    encoding: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class ChannelRecord:
+    id: int
+    schema_id: int
+    topic: str
+    message_encoding: str
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class McapScan:
+    """What :func:`scan_mcap` found in one file.
+
+    ``messages`` maps a channel id (of a wanted topic) to its log times (int64) and payloads
+    (zero-copy views into the file or a decompressed chunk), ordered by log time, then by file
+    order. ``order`` gives, per channel, each message's position in the whole file (for a merge
+    over channels in the same order).
+    """
+
+    path: Path
+    size: int
+    truncated: bool
+    profile: str
+    library: str
+    schemas: dict[int, SchemaRecord]
+    channels: dict[int, ChannelRecord]
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+    message_count: int
+    messages: dict[int, tuple[np.ndarray, list[memoryview]]] = field(repr=False)
+    order: dict[int, np.ndarray] = field(repr=False)
+
+    def topic_messages(self, topic: str) -> tuple[np.ndarray, list[memoryview]]:
+        """Log times and payloads of one topic (every channel on it, merged in order)."""
+        ids = [cid for cid, ch in self.channels.items() if ch.topic == topic and cid in self.messages]
+        if not ids:
+            return np.empty(0, np.int64), []
+        if len(ids) == 1:
+            return self.messages[ids[0]]
+        times = np.concatenate([self.messages[c][0] for c in ids])
+        seq = np.concatenate([self.order[c] for c in ids])
+        payloads = [p for c in ids for p in self.messages[c][1]]
+        idx = np.lexsort((seq, times))
+        return times[idx], [payloads[i] for i in idx]
+
+    def iter_messages(self) -> Iterator[tuple[ChannelRecord, int, memoryview]]:
+        """Every kept message as ``(channel, log_time_ns, payload)``, by log time, then file order."""
+        rows = [(int(t), int(s), cid, k) for cid, (times, _p) in self.messages.items()
+                if cid in self.channels
+                for k, (t, s) in enumerate(zip(times, self.order[cid]))]
+        rows.sort()
+        for t, _s, cid, k in rows:
+            yield self.channels[cid], t, self.messages[cid][1][k]
+
+
+class _Cut(Exception):
+    """The data end inside a record: the file was cut there."""
+
+
+class _Corrupt(Exception):
+    pass
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def _read_file(p: Path, limits: ScanLimits) -> bytes:
+    """The bytes of a regular file; anything else is refused before a read can block."""
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise LogError(f"{p}: cannot read the log: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise LogError(f"{p}: cannot read the log: it is {_kind(st.st_mode)}, not a regular file")
+        if st.st_size > limits.max_file_bytes:
+            raise LogError(
+                f"{p}: the file has {st.st_size} bytes, more than the reader's cap of "
+                f"{limits.max_file_bytes} (ScanLimits.max_file_bytes)"
+            )
+        chunks, left = [], st.st_size
+        while left > 0:  # a file still being written reads as the prefix it had when opened
+            piece = os.read(fd, min(left, 64 * _MiB))
+            if not piece:
+                break
+            chunks.append(piece)
+            left -= len(piece)
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    except OSError as exc:
+        raise LogError(f"{p}: cannot read the log: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+
+
+def _ends_with_footer(data: bytes) -> bool:
+    footer_at = len(data) - len(MAGIC) - _FOOTER_LENGTH
+    return (
+        footer_at >= len(MAGIC)
+        and data.endswith(MAGIC)
+        and data[footer_at] == _OP_FOOTER
+        and int.from_bytes(data[footer_at + 1 : footer_at + 9], "little") == _FOOTER_LENGTH - 9
+    )
+
+
+def _string(buf: Any, pos: int, end: int) -> tuple[str, int]:
+    if pos + 4 > end:
+        raise _Corrupt("a string runs past its record")
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    if pos + n > end:
+        raise _Corrupt("a string runs past its record")
+    try:
+        return bytes(buf[pos : pos + n]).decode(), pos + n
+    except UnicodeDecodeError:
+        raise _Corrupt("a string is not UTF-8") from None
+
+
+def _string_map(buf: Any, pos: int, end: int) -> tuple[dict[str, str], int]:
+    if pos + 4 > end:
+        raise _Corrupt("a map runs past its record")
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    stop = pos + n
+    if stop > end:
+        raise _Corrupt("a map runs past its record")
+    out: dict[str, str] = {}
+    while pos < stop:
+        k, pos = _string(buf, pos, stop)
+        v, pos = _string(buf, pos, stop)
+        out[k] = v
+    return out, stop
+
+
+def _blob(buf: Any, pos: int, end: int, width: struct.Struct) -> tuple[Any, int]:
+    if pos + width.size > end:
+        raise _Corrupt("a byte array runs past its record")
+    (n,) = width.unpack_from(buf, pos)
+    pos += width.size
+    if pos + n > end:
+        raise _Corrupt("a byte array runs past its record")
+    return buf[pos : pos + n], pos + n
+
+
+class _Walker:
+    """The state of one scan: definitions, metadata, kept messages."""
+
+    def __init__(self, p: Path, buf: bytes, topics: Collection[str] | None, limits: ScanLimits):
+        self.p = p
+        self.buf = buf
+        self.topics = None if topics is None else frozenset(topics)
+        self.limits = limits
+        self.schemas: dict[int, SchemaRecord] = {}
+        self.channels: dict[int, ChannelRecord] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.attachments: dict[str, bytes] = {}
+        # channel id -> [times, payloads, file order]; None: a known channel not wanted
+        self.buckets: dict[int, list[list] | None] = {}
+        self.count = 0
+        self.idle = 0
+        self.decompressed = 0
+        self.profile = ""
+        self.library = ""
+        self._zstd: Any = None
+
+    # -- definitions --------------------------------------------------------------------------
+    def definition(self, buf: Any, op: int, body: int, end: int) -> None:
+        if op == _OP_SCHEMA:
+            if body + 2 > end:
+                raise _Corrupt("a schema record is too short")
+            (sid,) = _U16.unpack_from(buf, body)
+            name, q = _string(buf, body + 2, end)
+            enc, q = _string(buf, q, end)
+            data, _ = _blob(buf, q, end, _U32)
+            rec = SchemaRecord(sid, name, enc, bytes(data))
+            old = self.schemas.get(sid)
+            if old is not None and old != rec:
+                raise _Corrupt(f"schema id {sid} is defined twice, differently")
+            self.schemas[sid] = rec
+            return
+        if body + 4 > end:
+            raise _Corrupt("a channel record is too short")
+        cid, sid = _SCHEMA_CHANNEL.unpack_from(buf, body)
+        topic, q = _string(buf, body + 4, end)
+        enc, q = _string(buf, q, end)
+        meta, _ = _string_map(buf, q, end)
+        ch = ChannelRecord(cid, sid, topic, enc, meta)
+        old_ch = self.channels.get(cid)
+        if old_ch is not None:
+            if old_ch != ch:
+                raise _Corrupt(f"channel id {cid} is defined twice, differently")
+            return
+        self.channels[cid] = ch
+        wanted = self.topics is None or topic in self.topics
+        if cid in self.buckets:  # its messages came first: keep or drop them now
+            if not wanted:
+                self.buckets[cid] = None
+        else:
+            self.buckets[cid] = [[], [], []] if wanted else None
+
+    # -- records --------------------------------------------------------------------------------
+    def records(self, data: Any, start: int, stop: int, *, top: bool) -> int:
+        """Walk records in ``data[start:stop]``; returns where the walk ended.
+
+        At the top level a record past ``stop`` is a cut (:class:`_Cut`); inside a chunk it is
+        corruption. Top level also handles chunks, metadata, attachments and the data end.
+        """
+        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+        buckets = self.buckets
+        view = memoryview(data)
+        off = start
+        count = self.count
+        try:
+            while off < stop:
+                if off + 9 > stop:
+                    if top:
+                        raise _Cut()
+                    raise _Corrupt("a record header runs past the end of its chunk")
+                op, length = unpack_rec(data, off)
+                body = off + 9
+                nxt = body + length
+                if nxt > stop:
+                    if top:
+                        raise _Cut()
+                    raise _Corrupt(f"a record (opcode {op:#x}) runs past the end of its chunk")
+                if op == _OP_MESSAGE:
+                    if length < _MSG_HEADER:
+                        raise _Corrupt("a message record is too short")
+                    cid, _seq, log_time = unpack_msg(data, body)
+                    b = buckets.get(cid, _UNDEFINED)
+                    if b is not None:
+                        if b is _UNDEFINED:  # a message before its channel: keep until defined
+                            b = buckets[cid] = [[], [], []]
+                        b[0].append(log_time)
+                        b[1].append(view[body + _MSG_HEADER : nxt])
+                        b[2].append(count)
+                    count += 1
+                elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                    self.definition(data, op, body, nxt)
+                elif not top:
+                    self.idle += 1
+                    if self.idle > self.limits.max_idle_records:
+                        raise LogError(
+                            f"{self.p}: its chunks hold more than {self.limits.max_idle_records} "
+                            "records that are neither messages nor definitions "
+                            "(ScanLimits.max_idle_records); refusing to walk them"
+                        )
+                elif op == _OP_CHUNK:
+                    self.count = count
+                    self.chunk(off, body, nxt)
+                    count = self.count
+                elif op == _OP_METADATA:
+                    name, q = _string(data, body, nxt)
+                    meta, _ = _string_map(data, q, nxt)
+                    old = self.metadata.get(name)
+                    if old is not None and old != meta:
+                        raise _Corrupt(f"two {name!r} metadata records disagree")
+                    self.metadata[name] = meta
+                elif op == _OP_ATTACHMENT:
+                    self.attachment(data, body, nxt)
+                elif op == _OP_HEADER:
+                    self.profile, q = _string(data, body, nxt)
+                    self.library, _ = _string(data, q, nxt)
+                elif op == _OP_DATA_END:
+                    if length < 4:
+                        raise _Corrupt("the data-end record is too short")
+                    (crc,) = _U32.unpack_from(data, body)
+                    if crc and zlib.crc32(view[:off]) != crc:
+                        raise LogError(
+                            f"{self.p}: corrupt MCAP: the data section fails its CRC check; "
+                            "re-record the mission"
+                        )
+                    self.count = count
+                    return nxt
+                elif op == _OP_FOOTER:
+                    self.count = count
+                    return off
+                # anything else (indexes, statistics, private opcodes) is skipped by length
+                off = nxt
+        finally:
+            self.count = count
+        return off
+
+    def attachment(self, data: Any, body: int, end: int) -> None:
+        q = body + 16
+        if q > end:
+            raise _Corrupt("an attachment record is too short")
+        name, q = _string(data, q, end)
+        _media, q = _string(data, q, end)
+        blob, q = _blob(data, q, end, _U64)
+        if q + 4 > end:
+            raise _Corrupt("an attachment record is too short")
+        (crc,) = _U32.unpack_from(data, q)
+        if crc and zlib.crc32(memoryview(data)[body:q]) != crc:
+            raise LogError(f"{self.p}: corrupt MCAP: attachment {name!r} fails its CRC check")
+        self.attachments[name] = bytes(blob)
+
+    def chunk(self, start: int, body: int, end: int) -> None:
+        buf = self.buf
+        if body + _CHUNK_HEAD.size > end:
+            raise _Corrupt("a chunk record is too short")
+        _t0, _t1, usize, crc = _CHUNK_HEAD.unpack_from(buf, body)
+        compression, q = _string(buf, body + _CHUNK_HEAD.size, end)
+        records, _ = _blob(buf, q, end, _U64)
+        where = f"{self.p}: the chunk at byte {start}"
+        bad = f"{self.p}: corrupt MCAP: the chunk at byte {start}"
+        if usize > self.limits.max_chunk_bytes:
+            raise LogError(
+                f"{where} declares {usize} uncompressed bytes, more than the reader's cap of "
+                f"{self.limits.max_chunk_bytes} (ScanLimits.max_chunk_bytes)"
+            )
+        self.decompressed += usize
+        if self.decompressed > self.limits.max_decompressed_bytes:
+            raise LogError(
+                f"{self.p}: its chunks declare more than {self.limits.max_decompressed_bytes} "
+                "uncompressed bytes in all (ScanLimits.max_decompressed_bytes)"
+            )
+        data = self.decompress(bad, compression, records, usize)
+        if len(data) != usize:
+            raise LogError(
+                f"{bad} holds {len(data)} bytes once decompressed, not the {usize} it declares"
+            )
+        if crc and zlib.crc32(data) != crc:
+            raise LogError(f"{bad} fails its CRC check (re-record the mission)")
+        try:
+            self.records(data, 0, len(data), top=False)
+        except _Corrupt as exc:
+            raise LogError(f"{bad}: {exc}") from None
+
+    def decompress(self, where: str, compression: str, records: Any, usize: int) -> Any:
+        if compression == "":
+            return records
+        if compression == "zstd":
+            import zstandard
+
+            if self._zstd is None:
+                self._zstd = zstandard.ZstdDecompressor()
+            try:
+                if zstandard.frame_content_size(records) == usize:
+                    return self._zstd.decompress(records)  # allocates the declared (capped) size
+                # no or another content size in the frame: stream, stopping past the declared size
+                with self._zstd.stream_reader(records, read_across_frames=True) as r:
+                    return r.read(usize + 1)
+            except zstandard.ZstdError as exc:
+                raise LogError(f"{where} does not decompress (zstd: {exc})") from None
+        if compression == "lz4":
+            try:
+                import lz4.frame
+            except ImportError:
+                raise LogError(f"{where} is lz4-compressed; install the lz4 package to read it") from None
+            try:
+                return lz4.frame.LZ4FrameDecompressor().decompress(bytes(records), max_length=usize + 1)
+            except RuntimeError as exc:
+                raise LogError(f"{where} does not decompress (lz4: {exc})") from None
+        raise LogError(f"{where} uses compression {compression!r}, which this reader does not know "
+                       "(it reads zstd, lz4 and uncompressed chunks)")
+
+
+def scan_mcap(
+    path: str | os.PathLike[str],
+    *,
+    topics: Collection[str] | None = None,
+    limits: ScanLimits = DEFAULT_LIMITS,
+) -> McapScan:
+    """Walk one MCAP file front to back, keeping the messages of ``topics``.
+
+    Parameters
+    ----------
+    path : path-like
+        A regular file.
+    topics : collection of str or None, keyword-only
+        Topics whose messages to keep (None: every topic). Every schema, channel, metadata and
+        attachment record is read whatever the filter, from wherever it sits.
+    limits : ScanLimits, keyword-only
+
+    Returns
+    -------
+    McapScan
+
+    Raises
+    ------
+    LogError
+        Not a regular file, not MCAP, a failed CRC, a record that does not parse before the end
+        of the file, a chunk above the caps or of an unknown compression.
+    """
+    p = Path(path)
+    if not isinstance(limits, ScanLimits):
+        raise TypeError(f"limits must be a ScanLimits, not {type(limits).__name__}")
+    buf = _read_file(p, limits)
+    if len(buf) < len(MAGIC) or buf[: len(MAGIC)] != MAGIC:
+        what = "an empty file" if not buf else "its first bytes are not the MCAP magic"
+        raise LogError(f"{p}: not an MCAP file ({what})")
+    whole = _ends_with_footer(buf)
+    w = _Walker(p, buf, topics, limits)
+    truncated = False
+    try:
+        end = w.records(buf, len(MAGIC), len(buf), top=True)
+    except _Cut:
+        if whole:
+            raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None
+        truncated = True
+    except _Corrupt as exc:
+        raise LogError(f"{p}: corrupt MCAP: {exc}") from None
+    else:
+        if not whole:
+            truncated = True  # the data end read, the summary or footer cut
+        else:
+            _check_summary_crc(p, buf)
+            del end
+    messages: dict[int, tuple[np.ndarray, list[memoryview]]] = {}
+    order: dict[int, np.ndarray] = {}
+    for cid, b in w.buckets.items():
+        if b is None:
+            continue
+        if cid not in w.channels:  # messages on a channel never defined
+            raise LogError(f"{p}: corrupt MCAP: messages on channel {cid}, which has no channel record")
+        times = np.fromiter(b[0], dtype=np.uint64, count=len(b[0])).astype(np.int64)
+        seq = np.asarray(b[2], dtype=np.int64)
+        payloads = b[1]
+        if times.size > 1 and np.any(times[1:] < times[:-1]):
+            idx = np.argsort(times, kind="stable")
+            times, seq, payloads = times[idx], seq[idx], [payloads[i] for i in idx]
+        messages[cid] = (times, payloads)
+        order[cid] = seq
+    return McapScan(p, len(buf), truncated, w.profile, w.library, w.schemas, w.channels,
+                    w.metadata, w.attachments, w.count, messages, order)
+
+
+def _check_summary_crc(p: Path, data: bytes) -> None:
+    footer_at = len(data) - len(MAGIC) - _FOOTER_LENGTH
+    summary_start, _offset_start, crc = struct.unpack_from("<QQI", data, footer_at + 9)
+    if crc == 0:
+        return
+    start = summary_start or footer_at
+    if not len(MAGIC) <= start <= footer_at:
+        raise LogError(f"{p}: corrupt MCAP: the footer's summary start {summary_start} is outside the file")
+    got = zlib.crc32(memoryview(data)[start : footer_at + _FOOTER_LENGTH - 4])
+    if got != crc:
+        raise LogError(f"{p}: corrupt MCAP: the summary section fails its CRC check "
+                       f"(expected {crc}, calculated {got})")
+
+
+# ------------------------------------------------------------------------------------------------
+# the contract
+
+
+@dataclass(frozen=True)
+class LogArrays:
+    """One log read through the contract (:func:`read_log`).
+
+    Attributes
+    ----------
+    path : str
+    config : dict
+        The ``mission`` metadata, each value JSON-decoded and checked
+        (:func:`pursuit_replay.schema.decode_config`).
+    status : {"complete", "failed", "incomplete"}
+    error : str or None
+        The recorder's error text of a failed mission.
+    truncated : bool
+        The file was cut before its footer.
+    steps_recorded : int or None
+    topics : tuple of str
+        Topics of the pursuit schema present in the log, in schema order.
+    message_count : int
+        Messages in the file, every channel.
+    arrays : dict
+        ``{topic: {field: ndarray}}`` for the topics decoded, plus ``"step"`` and
+        ``"log_time_ns"`` per topic, ordered by step (which the checks require to increase
+        with log time). Per-site fields are ``(T, N)``; ``/field`` gives ``x`` ``(nx,)``, ``y``
+        ``(ny,)`` and ``phi`` ``(T, ny, nx)``.
+    schema_version : str
+    ignored_topics : tuple of str
+        Topics outside the pursuit schema (ignored, named in one :class:`ForeignTopicWarning`).
+    attachments : dict
+        Attachment bytes by name.
+    time_range_ns : tuple of int
+        Earliest and latest log time of the messages of pursuit topics ((0, 0) if none).
+    message_counts : dict
+        Messages per pursuit topic present.
+    """
+
+    path: str
+    config: dict[str, Any]
+    status: schema.Status
+    error: str | None
+    truncated: bool
+    steps_recorded: int | None
+    topics: tuple[str, ...]
+    message_count: int
+    arrays: dict[str, dict[str, np.ndarray]] = field(repr=False)
+    schema_version: str = ""
+    ignored_topics: tuple[str, ...] = ()
+    attachments: dict[str, bytes] = field(default_factory=dict, repr=False)
+    time_range_ns: tuple[int, int] = (0, 0)
+    message_counts: dict[str, int] = field(default_factory=dict)
+
+
+def read_log(
+    path: str | os.PathLike[str],
+    topics: Sequence[str] | None = None,
+    *,
+    messages: bool = True,
+    partial: bool = True,
+    require: bool = False,
+    limits: ScanLimits = DEFAULT_LIMITS,
+    warn: bool = True,
+) -> LogArrays:
+    """Read one mission log through the contract: configuration, status and checked arrays.
+
+    Parameters
+    ----------
+    path : path-like
+    topics : sequence of str or None
+        Topics of the schema to decode (None: every one). Others are not decoded.
+    messages : bool, keyword-only
+        False decodes no message (configuration, status and topics only).
+    partial : bool, keyword-only
+        Decode the messages of a truncated log too (every complete chunk before the cut);
+        False returns a truncated log with no arrays.
+    require : bool, keyword-only
+        Raise if a topic asked for is not in a log that is not truncated.
+    limits : ScanLimits, keyword-only
+    warn : bool, keyword-only
+        Emit :class:`TruncatedLogWarning` / :class:`ForeignTopicWarning`.
+
+    Raises
+    ------
+    LogError
+        Everything :func:`scan_mcap` refuses; a configuration, status, schema record, channel
+        or message value outside the contract (the message names the field); a topic asked
+        for missing (with ``require``).
+    """
+    spath = str(path)
+    if topics is None:
+        topics = tuple(schema.TOPICS)
+    topics = tuple(topics)
+    for t in topics:
+        if t not in schema.TOPICS:
+            raise ValueError(f"{t!r} is not a topic of the log contract")
+    sc = scan_mcap(path, topics=topics if messages else (), limits=limits)
+    src = spath
+    if warn and sc.truncated:
+        warnings.warn(
+            f"{spath}: the log is truncated (cut at byte {sc.size} before its footer); "
+            "reading every complete message before the cut", TruncatedLogWarning, stacklevel=2)
+    config = schema.decode_config(sc.metadata.get(schema.MISSION_METADATA), source=src,
+                                  truncated=sc.truncated)
+    version = config["schema_version"]
+    status, error, steps_recorded = schema.decode_status(sc.metadata.get(schema.STATUS_METADATA),
+                                                         source=src)
+    schema.check_status(status, steps_recorded, config, source=src)
+    by_topic: dict[str, int] = {}
+    foreign: set[str] = set()
+    for cid in sorted(sc.channels):
+        ch = sc.channels[cid]
+        rec = sc.schemas.get(ch.schema_id)
+        ours = schema.check_channel(
+            ch.topic, ch.message_encoding,
+            None if rec is None else (rec.name, rec.encoding, rec.data), source=src,
+        )
+        if not ours:
+            foreign.add(ch.topic)
+            continue
+        if ch.topic in by_topic:
+            raise LogError(f"{src}: topic {ch.topic} is registered on two channels "
+                           f"({by_topic[ch.topic]} and {cid}); the contract has one per topic")
+        by_topic[ch.topic] = cid
+    present = tuple(t for t in schema.TOPICS if t in by_topic)
+    if warn and foreign:
+        warnings.warn(f"{spath}: ignoring topic(s) not in schema version {version}: "
+                      f"{', '.join(sorted(foreign))}", ForeignTopicWarning, stacklevel=2)
+    arrays: dict[str, dict[str, np.ndarray]] = {}
+    counts: dict[str, int] = {}
+    lo, hi = None, None
+    if messages and (partial or not sc.truncated):
+        n_sites = config["n_sites"]
+        for t in topics:
+            if t not in by_topic:
+                if require and not sc.truncated:
+                    raise LogError(f"{src}: topic {t} is missing; the log has "
+                                   f"{', '.join(present) or 'no topic of the schema'}")
+                continue
+            times, payloads = sc.messages.get(by_topic[t], (np.empty(0, np.int64), []))
+            arr = schema.topic_arrays(t, times, payloads, n_sites=n_sites, source=src)
+            arrays[t] = arr
+            counts[t] = int(times.size)
+            if times.size:
+                lo = int(times[0]) if lo is None else min(lo, int(times[0]))
+                hi = int(times[-1]) if hi is None else max(hi, int(times[-1]))
+        if status == "complete" and not sc.truncated:
+            for t in topics:
+                if t in arrays and schema.TOPICS[t].required and steps_recorded is not None:
+                    got = arrays[t]["step"].size
+                    if got and got != steps_recorded:  # a channel registered, never used: none
+                        raise LogError(
+                            f"{src}: mission_status steps_recorded = {steps_recorded} but topic "
+                            f"{t} holds {got} steps; the log is inconsistent")
+    return LogArrays(
+        spath, config, status, error, sc.truncated, steps_recorded, present, sc.message_count,
+        arrays, version, tuple(sorted(foreign)), sc.attachments,
+        (lo, hi) if lo is not None else (0, 0), counts,
+    )
+
+
+@dataclass(frozen=True)
+class LogStatus:
+    """What resume needs to know of a log, read cheaply (no message decoded).
+
+    Attributes
+    ----------
+    path : str
+    config : dict
+        The checked configuration (every key of the ``mission`` record).
+    status : {"complete", "failed", "incomplete"}
+    steps_recorded : int or None
+    error : str or None
+        The recorder's error text of a failed mission (not a reading error: those raise).
+    truncated : bool
+    schema_version : str
+    topics : tuple of str
+        Topics of the pursuit schema present.
+    message_count : int
+    """
+
+    path: str
+    config: dict[str, Any]
+    status: schema.Status
+    steps_recorded: int | None
+    error: str | None
+    truncated: bool
+    schema_version: str
+    topics: tuple[str, ...]
+    message_count: int
+
+    @property
+    def complete(self) -> bool:
+        """A finished log a resume can keep: status complete, not cut, every required topic,
+        and as many steps recorded as the configuration's ``n_steps``."""
+        return (self.status == "complete" and not self.truncated
+                and all(t in self.topics for t in schema.REQUIRED_TOPICS)
+                and self.steps_recorded == self.config.get("n_steps"))
+
+
+def log_status(path: str | os.PathLike[str], *, limits: ScanLimits = DEFAULT_LIMITS) -> LogStatus:
+    """The configuration and status of one log through the same scan and checks, decoding no
+    message: every chunk is still decompressed and its CRC checked (definitions may sit in any
+    chunk), about a millisecond for a 176-step mission.
+
+    Raises
+    ------
+    LogError
+        As :func:`read_log`: the log cannot be read or breaks the contract.
+    """
+    log = read_log(path, (), messages=False, limits=limits, warn=False)
+    return LogStatus(log.path, log.config, log.status, log.steps_recorded, log.error,
+                     log.truncated, log.schema_version, log.topics, log.message_count)
