@@ -181,8 +181,8 @@ def _read_with_replay(path: str | os.PathLike, topics: Sequence[str]) -> LogArra
                 arr[name] = np.asarray(ds[name].values)
             arrays[t] = arr
     return LogArrays(str(path), dict(log.config), log.status, log.error, bool(log.truncated),
-                     log.steps_recorded, tuple(log.topics), int(sum(log.message_counts.values())),
-                     arrays, log.schema_version, log.ignored_topics)
+                     log.steps_recorded, tuple(log.topics), log.message_total, arrays,
+                     log.schema_version, log.ignored_topics)
 
 
 def read_estimates(path: str | os.PathLike, *, reader: Reader = "fast") -> xr.Dataset:
@@ -458,6 +458,43 @@ class Analysis:
                         "n_missions": n,
                     })
         return rows
+
+    def to_xarray(self) -> xr.Dataset:
+        """The table as a tidy :class:`xarray.Dataset` over ``(dataset, controller, r_phi)``.
+
+        Variables: ``normalized_rms_error``, ``std``, ``ci95``, ``rms_error``, ``r_phi_abs``,
+        ``n_missions`` (0 where no mission: those cells are NaN) and the per-mission
+        ``mission_normalized_rms_error`` over ``(..., instance)`` (mean over sites). Attributes
+        name the logs used and left out.
+        """
+        ds = self.summary.copy()
+        ds["mission_normalized_rms_error"] = self.errors["normalized_rms_error"].mean(
+            "site", skipna=True).assign_attrs(long_name="normalised RMS error per mission, mean over sites")
+        ds.attrs.update({
+            "description": "Reed & Hover (2014) §6.2.2 normalised RMS estimation error (Fig. 10)",
+            "n_logs": self.n_logs,
+            "n_left_out": len(self.left_out),
+        })
+        return ds
+
+    def to_dataframe(self) -> Any:
+        """The summary rows as a :class:`pandas.DataFrame` (one row per dataset, controller and
+        Rφ with at least one mission).
+
+        Raises
+        ------
+        ModuleNotFoundError
+            pandas is not installed (``pip install pandas``); :meth:`to_xarray` and
+            :meth:`to_rows` need no pandas.
+        """
+        try:
+            import pandas as pd
+        except ModuleNotFoundError:
+            raise ModuleNotFoundError(
+                "Analysis.to_dataframe needs pandas, which is not installed (pip install "
+                "pandas); to_xarray() and to_rows() work without it", name="pandas") from None
+        rows = self.to_rows()
+        return pd.DataFrame([{k: r[k] for k in _ROW_KEYS} for r in rows], columns=list(_ROW_KEYS))
 
     def to_json(self) -> str:
         """A JSON list: the summary rows (``"kind": "summary"``), then the crossovers

@@ -85,6 +85,8 @@ class MissionLog:
         From ``mission_status`` (None when incomplete).
     ignored_topics : tuple[str, ...]
         Topics outside the schema that the log also carries (ignored).
+    message_total : int
+        Messages in the file, on every channel (those ignored included).
 
     Indexing with a topic gives that topic as an :class:`xarray.Dataset`: dims ``(time, site)``,
     coords ``time`` (mission time in seconds, ``log_time / 1e9``), ``step`` (on ``time``) and
@@ -105,6 +107,7 @@ class MissionLog:
     schema_version: str = schema.SCHEMA_VERSION
     steps_recorded: int | None = None
     ignored_topics: tuple[str, ...] = ()
+    message_total: int = 0
     _arrays: dict[str, dict[str, np.ndarray]] = field(default_factory=dict, repr=False)
     _cache: dict[str, xr.Dataset] = field(default_factory=dict, repr=False)
 
@@ -187,6 +190,7 @@ def open_log(path: str | os.PathLike[str], *, limits: ScanLimits = DEFAULT_LIMIT
         schema_version=log.schema_version,
         steps_recorded=log.steps_recorded,
         ignored_topics=log.ignored_topics,
+        message_total=log.message_count,
         _arrays=log.arrays,
     )
 

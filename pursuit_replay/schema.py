@@ -392,16 +392,19 @@ def _rule_version(v: Any) -> str | None:
 
 
 def _rule_start_time(v: Any) -> str | None:
-    from datetime import datetime, timedelta
+    from datetime import datetime
 
+    if v is None:
+        return None
     if not isinstance(v, str):
-        return "must be an ISO-8601 UTC date and time string"
+        return "must be an ISO-8601 date and time string in UTC, or null"
+    text = v.strip()
     try:
-        t = datetime.fromisoformat(v)
+        t = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith(("Z", "z")) else text)
     except ValueError:
-        return "must be an ISO-8601 UTC date and time, e.g. 2014-06-01T00:00:00Z"
-    if t.tzinfo is None or t.utcoffset() != timedelta(0):
-        return "must be in UTC (end it with Z or +00:00)"
+        return "must be an ISO-8601 date and time, e.g. 2014-06-01T00:00:00Z"
+    if t.tzinfo is None or t.utcoffset() is None:
+        return "must name its UTC offset (end it with Z)"
     return None
 
 
@@ -431,6 +434,7 @@ CONFIG_RULES: dict[str, Any] = {
     "scalar_name": _rule_opt_str,
     "scalar_units": _rule_opt_str,
     "start_time": _rule_start_time,
+    "time_unit_s": _rule_number(strict=True, nullable=True),
 }
 
 

@@ -7,8 +7,11 @@ optionally writes the Fig. 10 and Fig. 11 style PNGs (``--plots DIR``).
 
 Output streams. The table (or CSV/JSON) goes to stdout. With ``--csv`` the crossovers and the
 left-out logs go to stderr as text (CSV holds the table only); with ``--json`` they are part of
-the JSON list (``"kind": "crossover"`` / ``"left_out"`` rows after the ``"summary"`` rows) and a
-one-line note of the left-out count goes to stderr.
+the JSON list (``"kind": "crossover"`` / ``"left_out"`` rows after the ``"summary"`` rows, each
+left-out row with its one-line ``reason``) and a one-line note of the left-out count goes to
+stderr. Every left-out log is named with the same one-line reason ``pursuit-replay info`` gives
+for it; one malformed log never stops the table of the good ones. Topics outside the schema are
+ignored, named once on stderr.
 """
 
 from __future__ import annotations
@@ -41,8 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", metavar="N", type=int, default=1,
                         help="processes reading logs in parallel (default 1)")
     parser.add_argument("--reader", choices=("fast", "replay"), default="fast",
-                        help="log reader: this module's filtered reader (default) or "
-                        "pursuit_replay.replay.open_log; the numbers are identical")
+                        help="decode only the two topics the table needs (default) or every "
+                        "topic through pursuit_replay.replay.open_log; both use the one log "
+                        "reader and give identical numbers")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -56,6 +60,11 @@ def run(args: argparse.Namespace) -> int:
         raise PursuitError(f"--workers must be a positive integer, got {args.workers}")
     analysis = analyze_logs(args.logs, workers=args.workers, reader=args.reader,
                             progress=not args.no_progress and sys.stderr.isatty())
+    if analysis.ignored_topics:
+        names = ", ".join(f"{t} (in {n} log{'s' if n > 1 else ''})"
+                          for t, n in analysis.ignored_topics.items())
+        print(f"pursuit-replay analyze: warning: ignoring topic(s) not in the schema: {names}",
+              file=sys.stderr)
     if args.json:
         print(analysis.to_json())
         if analysis.left_out:

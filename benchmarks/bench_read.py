@@ -1,0 +1,193 @@
+"""Reading speed: the one log reader against a bare mcap read + JSON decode, in the same run.
+
+Figures (messages per second, every message of every log counted, all topics):
+
+``analyze_msgs_per_s``
+    :func:`pursuit_replay.analysis.analyze_logs` (the paper's Fig. 10 statistics, §6.2.2) over
+    the logs, one process. Baseline ``bare_mcap_msgs_per_s``: mcap's
+    ``make_reader(f).iter_messages()`` and ``json.loads`` of every message, nothing kept.
+    Goal: at least 4× the baseline.
+``replay_msgs_per_s``
+    :func:`pursuit_replay.replay.open_log` and every topic built as an :class:`xarray.Dataset`.
+    Same baseline; goal: at least 1×.
+``mcap_stream_msgs_per_s``
+    mcap's public ``StreamReader`` walking the same files (no JSON): the figure quoted in
+    :mod:`pursuit_replay.scan` for why the scan core parses records itself.
+
+The logs are 176-step, 8-vehicle synthetic missions (:mod:`recorders.synthetic`) written by the
+project's recorder (one chunk per step, nine topics, a ``/field`` snapshot every 5 steps), i.e.
+the layout of a sweep's logs. Each timing is the best of ``repeat`` runs.
+
+Run as a script (``python benchmarks/bench_read.py [--quick]``) or call :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+if __package__ in (None, ""):  # run as a script from anywhere: the checkout first on the path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+__all__ = ["run", "bare_mcap_read", "bench_analysis", "make_logs"]
+
+N_STEPS = 176
+N_SITES = 8
+
+
+def bare_mcap_read(
+    paths: Iterable[str | os.PathLike[str]], *, decoder: Literal["json", "orjson"] = "json"
+) -> int:
+    """The baseline: every message of every log through mcap's reader, its JSON decoded.
+
+    ``mcap.reader.make_reader(f).iter_messages()`` then ``json.loads(message.data)`` (or
+    ``orjson.loads``) on each, nothing kept. Returns the number of messages.
+    """
+    import orjson
+    from mcap.reader import make_reader
+
+    loads = json.loads if decoder == "json" else orjson.loads
+    n = 0
+    for p in paths:
+        with open(p, "rb") as f:
+            for _s, _c, m in make_reader(f).iter_messages():
+                loads(m.data)
+                n += 1
+    return n
+
+
+def mcap_stream_read(paths: Iterable[str | os.PathLike[str]]) -> int:
+    """mcap's public ``StreamReader`` over every record of every log (no JSON); messages seen."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    n = 0
+    for p in paths:
+        with open(p, "rb") as f:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                n += type(rec) is Message
+    return n
+
+
+def _best(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
+    best, out = float("inf"), None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def bench_analysis(
+    paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]],
+    *,
+    workers: int = 1,
+    reader: Literal["fast", "replay"] = "fast",
+    repeat: int = 1,
+) -> dict[str, Any]:
+    """Time :func:`~pursuit_replay.analysis.analyze_logs` and :func:`bare_mcap_read` on the same
+    logs (best of ``repeat``); the bare read is one process, compare it with ``workers=1``.
+
+    Returns the keys ``n_logs``, ``n_messages``, ``workers``, ``reader``, ``analyze_s``,
+    ``bare_mcap_s``, ``bare_mcap_orjson_s``, ``analyze_msgs_per_s``, ``bare_mcap_msgs_per_s``,
+    ``bare_mcap_orjson_msgs_per_s`` and ``ratio``.
+    """
+    from pursuit_replay.analysis import analyze_logs, collect_logs
+
+    files = [str(p) for p in collect_logs(paths)]
+    t_an, an = _best(lambda: analyze_logs(files, workers=workers, reader=reader), repeat)
+    t_bare, n = _best(lambda: bare_mcap_read(files), repeat)
+    t_or, _ = _best(lambda: bare_mcap_read(files, decoder="orjson"), repeat)
+    if an.n_messages != n:
+        raise RuntimeError(f"the analyzer counted {an.n_messages} messages, mcap {n}")
+    return {
+        "n_logs": len(files), "n_messages": int(n), "workers": workers, "reader": reader,
+        "analyze_s": t_an, "bare_mcap_s": t_bare, "bare_mcap_orjson_s": t_or,
+        "analyze_msgs_per_s": n / t_an, "bare_mcap_msgs_per_s": n / t_bare,
+        "bare_mcap_orjson_msgs_per_s": n / t_or, "ratio": t_bare / t_an,
+    }
+
+
+def make_logs(directory: Path, n_logs: int) -> list[Path]:
+    """``n_logs`` synthetic 176-step missions recorded into ``directory`` (seeds 0..n−1)."""
+    from recorders.synthetic import record_synthetic_mission
+
+    directory.mkdir(parents=True, exist_ok=True)
+    return [record_synthetic_mission(directory / f"mission-{k:03d}.mcap", n_sites=N_SITES,
+                                     n_steps=N_STEPS, seed=k) for k in range(n_logs)]
+
+
+def _replay(files: list[Path]) -> int:
+    import warnings
+
+    from pursuit_replay.replay import open_log
+
+    n = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for p in files:
+            log = open_log(p)
+            for topic in log.topics:
+                log[topic]
+            n += sum(log.message_counts.values())
+    return n
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """Measure the figures of the module docstring; JSON-able, each beside its baseline."""
+    n_logs, repeat = (6, 2) if quick else (40, 3)
+    with tempfile.TemporaryDirectory(prefix="bench_read_") as tmp:
+        files = make_logs(Path(tmp), n_logs)
+        an = bench_analysis(files, repeat=repeat)
+        n = an["n_messages"]
+        t_replay, n_replay = _best(lambda: _replay(files), repeat)
+        t_stream, n_stream = _best(lambda: mcap_stream_read(files), repeat)
+    if n_replay != n or n_stream != n:
+        raise RuntimeError(f"message counts differ: bare {n}, replay {n_replay}, stream {n_stream}")
+    bare = an["bare_mcap_msgs_per_s"]
+    replay = n / t_replay
+    return {
+        "n_logs": n_logs,
+        "n_messages": n,
+        "steps_per_log": N_STEPS,
+        "analyze_msgs_per_s": an["analyze_msgs_per_s"],
+        "bare_mcap_msgs_per_s": bare,
+        "bare_mcap_orjson_msgs_per_s": an["bare_mcap_orjson_msgs_per_s"],
+        "analyze_ratio": an["ratio"],
+        "analyze_goal_ratio": 4.0,
+        "replay_msgs_per_s": replay,
+        "replay_ratio": replay / bare,
+        "replay_goal_ratio": 1.0,
+        "mcap_stream_msgs_per_s": n / t_stream,
+        "figures": [
+            {"key": "analyze_msgs_per_s", "value": an["analyze_msgs_per_s"], "unit": "msgs/s",
+             "baseline_key": "bare_mcap_msgs_per_s", "baseline": bare,
+             "ratio": an["ratio"], "target": "≥ 4× bare"},
+            {"key": "replay_msgs_per_s", "value": replay, "unit": "msgs/s",
+             "baseline_key": "bare_mcap_msgs_per_s", "baseline": bare,
+             "ratio": replay / bare, "target": "≥ 1× bare"},
+            {"key": "mcap_stream_msgs_per_s", "value": n / t_stream, "unit": "msgs/s",
+             "baseline_key": "bare_mcap_msgs_per_s", "baseline": bare,
+             "ratio": n / t_stream / bare, "target": "(context: mcap's StreamReader, no JSON)"},
+        ],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer logs and repeats")
+    args = parser.parse_args(argv)
+    out = run(quick=args.quick)
+    print(json.dumps(out, indent=2, ensure_ascii=False))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
