@@ -115,11 +115,12 @@ def collect_logs(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list
     for p in paths:
         p = Path(p)
         if p.is_dir():
-            found = sorted(q for q in p.rglob("*.mcap") if q.is_file())
+            # anything but a directory is kept: the reader names what is wrong with it
+            found = sorted(q for q in p.rglob("*.mcap") if not q.is_dir())
             if not found:
                 raise LogError(f"{p}: no *.mcap logs in this directory (searched recursively)")
             out.extend(found)
-        elif p.is_file():
+        elif p.exists() or p.is_symlink():
             out.append(p)
         else:
             raise LogError(f"{p}: no such file or directory")

@@ -334,6 +334,8 @@ def _fail(source: str, message: str) -> LogError:
 def _describe(value: object) -> str:
     kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
             list: "an array", dict: "an object", _NONE: "null"}.get(type(value), type(value).__name__)
+    if value is None:
+        return kind
     text = repr(value)
     return f"{kind} ({text[:37] + '...' if len(text) > 40 else text})"
 
