@@ -1,0 +1,239 @@
+"""Tests of the one MCAP scan core (pursuit_replay.scan) on layouts built by hand.
+
+Files are made with the small independent record builder of ``test_hostile_logs`` (mcap.dev/spec)
+or with mcap's own ``Writer``; expected messages come from mcap's own readers or from the
+records the test wrote, never from the scanner under test.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+import warnings
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+from test_hostile_logs import MAGIC, chunk, mcap_file, metadata_record, record, string
+
+from pursuit_replay import schema
+from pursuit_replay.analysis import analyze_logs
+from pursuit_replay.errors import LogError
+from pursuit_replay.replay import TruncatedLogWarning, open_log
+from pursuit_replay.scan import LogStatus, log_status, read_log, scan_mcap
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = ROOT / "fixtures" / "golden.mcap"
+
+
+def schema_rec(sid: int, name: str, data: bytes = b"{}", enc: str = "jsonschema", pad: bytes = b"") -> bytes:
+    return record(0x03, struct.pack("<H", sid) + string(name) + string(enc)
+                  + struct.pack("<I", len(data)) + data + pad)
+
+
+def channel_rec(cid: int, sid: int, topic: str, enc: str = "json", pad: bytes = b"") -> bytes:
+    return record(0x04, struct.pack("<HH", cid, sid) + string(topic) + string(enc)
+                  + struct.pack("<I", 0) + pad)
+
+
+def message_rec(cid: int, log_time: int, data: bytes, seq: int = 0) -> bytes:
+    return record(0x05, struct.pack("<HIQQ", cid, seq, log_time, log_time) + data)
+
+
+def message_index(cid: int, entries: list[tuple[int, int]]) -> bytes:
+    body = b"".join(struct.pack("<QQ", t, o) for t, o in entries)
+    return record(0x07, struct.pack("<H", cid) + struct.pack("<I", len(body)) + body)
+
+
+def zchunk(records: bytes) -> bytes:
+    import zstandard
+
+    return chunk(zstandard.ZstdCompressor().compress(records), usize=len(records),
+                 compression="zstd", crc=zlib.crc32(records))
+
+
+def test_definitions_in_a_chunk_of_unwanted_messages_are_read():
+    """Channel B is defined in a chunk holding only A's messages (its index names A only);
+    reading B alone must still find B's messages in the next chunk."""
+    c1 = (schema_rec(1, "sa") + channel_rec(1, 1, "/a") + message_rec(1, 10, b'{"a":1}')
+          + schema_rec(2, "sb") + channel_rec(2, 2, "/b") + message_rec(1, 20, b'{"a":2}'))
+    c2 = message_rec(2, 15, b'{"b":1}') + message_rec(2, 25, b'{"b":2}')
+    data = mcap_file(zchunk(c1), message_index(1, [(10, 0), (20, 0)]), zchunk(c2),
+                     message_index(2, [(15, 0), (25, 0)]))
+    path = Path("/tmp") / f"defs-{id(data)}.mcap"
+    path.write_bytes(data)
+    try:
+        sc = scan_mcap(path, topics=("/b",))
+        times, payloads = sc.topic_messages("/b")
+        assert times.tolist() == [15, 25] and [bytes(p) for p in payloads] == [b'{"b":1}', b'{"b":2}']
+        assert sc.message_count == 4 and sc.topic_messages("/a")[0].size == 0
+        # mcap's own reader agrees on the file
+        got = [(c.topic, m.log_time) for _s, c, m in NonSeekingReader(io.BytesIO(data)).iter_messages()]
+        assert sorted(got) == [("/a", 10), ("/a", 20), ("/b", 15), ("/b", 25)]
+    finally:
+        path.unlink()
+
+
+def test_padded_records_private_opcodes_and_order(tmp_path):
+    """Records padded past their known fields, private opcodes at top level and inside a chunk,
+    messages out of log-time order with ties: handed back by (log time, file order)."""
+    msgs = [(1, 30, b"m0"), (2, 10, b"m1"), (1, 10, b"m2"), (2, 30, b"m3"), (1, 20, b"m4"),
+            (2, 10, b"m5")]
+    topic = {1: "/x", 2: "/y"}
+    expect = sorted(range(len(msgs)), key=lambda i: (msgs[i][1], i))
+    for pad in (b"", b"\xaa" * 5):
+        private = record(0x81, b"vendor data")
+        body = (schema_rec(1, "s", pad=pad) + channel_rec(1, 1, "/x", pad=pad) + private
+                + channel_rec(2, 1, "/y", pad=pad)
+                + b"".join(message_rec(c, t, d) for c, t, d in msgs[:3]) + record(0x80, b""))
+        body2 = b"".join(message_rec(c, t, d) for c, t, d in msgs[3:])
+        data = mcap_file(private, metadata_record("m", {"k": "v"}), zchunk(body), private,
+                         chunk(body2, usize=len(body2)))
+        path = tmp_path / "padded.mcap"
+        path.write_bytes(data)
+        sc = scan_mcap(path)
+        assert sc.metadata == {"m": {"k": "v"}} and not sc.truncated
+        got = [(ch.topic, t, bytes(p)) for ch, t, p in sc.iter_messages()]
+        assert got == [(topic[msgs[i][0]], msgs[i][1], msgs[i][2]) for i in expect]
+        for cid, name in topic.items():
+            want = [msgs[i][2] for i in expect if msgs[i][0] == cid]
+            assert [bytes(p) for p in sc.topic_messages(name)[1]] == want
+        if not pad:  # mcap 1.6's own reader misreads padded definitions in a chunk (0 messages)
+            theirs = sorted((c.topic, m.log_time, m.data) for _s, c, m in
+                            NonSeekingReader(io.BytesIO(data)).iter_messages(log_time_order=False))
+            assert sorted(got) == theirs
+
+
+def test_two_channels_on_one_topic_merge_in_order(tmp_path):
+    body = (schema_rec(1, "s") + channel_rec(1, 1, "/x") + channel_rec(2, 1, "/x")
+            + message_rec(2, 5, b"b5") + message_rec(1, 5, b"a5") + message_rec(1, 3, b"a3"))
+    path = tmp_path / "two.mcap"
+    path.write_bytes(mcap_file(chunk(body, usize=len(body))))
+    times, payloads = scan_mcap(path).topic_messages("/x")
+    assert times.tolist() == [3, 5, 5] and [bytes(p) for p in payloads] == [b"a3", b"b5", b"a5"]
+
+
+def test_crc_compression_and_structure_errors(tmp_path):
+    good = schema_rec(1, "s") + channel_rec(1, 1, "/x") + message_rec(1, 1, b"{}")
+    cases = {
+        "chunk-crc": (chunk(good, usize=len(good), crc=zlib.crc32(good) ^ 1),
+                      r"corrupt MCAP: the chunk at byte \d+ fails its CRC check"),
+        "compression": (chunk(good, usize=len(good), compression="brotli"),
+                        r"uses compression 'brotli', which this reader does not know"),
+        "size": (chunk(good, usize=len(good) + 3), r"holds \d+ bytes once decompressed, not the \d+ it declares"),
+        "inner": (chunk(good[:-1], usize=len(good) - 1), r"corrupt MCAP: the chunk at byte \d+: a record "
+                  r"\(opcode 0x5\) runs past the end of its chunk"),
+        "short-message": (record(0x05, b"\x01\x00"), r"corrupt MCAP: a message record is too short"),
+        "orphan": (message_rec(9, 1, b"{}"), r"messages on channel 9, which has no channel record"),
+        "redefined": (schema_rec(1, "s") + schema_rec(1, "t"), r"schema id 1 is defined twice, differently"),
+        "bad-utf8": (record(0x0C, struct.pack("<I", 2) + b"\xff\xfe" + struct.pack("<I", 0)),
+                     r"a string is not UTF-8"),
+    }
+    att_body = struct.pack("<QQ", 0, 0) + string("a.bin") + string("x") + struct.pack("<Q", 3) + b"abc"
+    cases["attachment-crc"] = (record(0x09, att_body + struct.pack("<I", zlib.crc32(att_body) ^ 1)),
+                               r"attachment 'a.bin' fails its CRC check")
+    for name, (rec, pattern) in cases.items():
+        path = tmp_path / f"{name}.mcap"
+        path.write_bytes(mcap_file(rec))
+        with pytest.raises(LogError, match=rf"{name}.mcap: .*{pattern}"):
+            scan_mcap(path)
+    # the same attachment with its right CRC reads
+    path = tmp_path / "att.mcap"
+    path.write_bytes(mcap_file(record(0x09, att_body + struct.pack("<I", zlib.crc32(att_body)))))
+    assert scan_mcap(path).attachments == {"a.bin": b"abc"}
+
+
+def test_cut_files_keep_every_complete_chunk(tmp_path):
+    bodies = [schema_rec(1, "s") + channel_rec(1, 1, "/x")] + [message_rec(1, t, b"%d" % t) for t in range(6)]
+    chunks = [zchunk(b) for b in bodies]
+    data = mcap_file(*chunks)
+    ends = np.cumsum([len(MAGIC) + len(record(0x01, string("") + string("hostile-test")))]
+                     + [len(c) for c in chunks])
+    for cut in range(len(MAGIC), len(data)):
+        path = tmp_path / "cut.mcap"
+        path.write_bytes(data[:cut])
+        sc = scan_mcap(path, topics=("/x",))
+        whole = int(np.sum(ends[1:] <= cut))  # chunks that end before the cut
+        assert sc.truncated == (cut < len(data)), cut
+        assert sc.topic_messages("/x")[0].tolist() == list(range(max(0, whole - 1))), cut
+
+
+def test_scan_of_golden_agrees_with_mcaps_reader():
+    summary_reader = make_reader(io.BytesIO(GOLDEN.read_bytes()), validate_crcs=True)
+    theirs: dict[str, list] = {}
+    for _s, c, m in summary_reader.iter_messages(log_time_order=True):
+        theirs.setdefault(c.topic, []).append((m.log_time, m.data))
+    sc = scan_mcap(GOLDEN)
+    assert sc.message_count == sum(len(v) for v in theirs.values())
+    for topic, rows in theirs.items():
+        times, payloads = sc.topic_messages(topic)
+        assert list(zip(times.tolist(), map(bytes, payloads))) == rows
+    for t in schema.TOPICS:  # a filter keeps exactly its topic
+        only = scan_mcap(GOLDEN, topics=(t,))
+        assert [ch.topic for ch, _t, _p in only.iter_messages()] == [t] * len(theirs[t])
+
+
+def test_log_status_is_the_contract_without_messages():
+    st = log_status(GOLDEN)
+    full = open_log(GOLDEN)
+    assert isinstance(st, LogStatus) and st.complete
+    assert (st.config, st.status, st.steps_recorded, st.error, st.truncated, st.topics) == (
+        full.config, full.status, full.steps_recorded, full.error, False, full.topics)
+    assert st.schema_version == full.schema_version == full.config["schema_version"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # log_status warns of nothing: resume decides quietly
+        cut = log_status(ROOT / "fixtures" / "truncated.mcap")
+    assert cut.truncated and not cut.complete and cut.status == "incomplete"
+    with pytest.raises(LogError, match="fails its CRC check"):
+        log_status(ROOT / "fixtures" / "corrupt.mcap")
+    with pytest.raises(LogError, match="schema version '999'"):
+        log_status(ROOT / "fixtures" / "wrong_version.mcap")
+
+
+def test_read_log_options_are_checked():
+    with pytest.raises(ValueError, match="'/nope' is not a topic of the log contract"):
+        read_log(GOLDEN, ["/nope"])
+    with pytest.raises(TypeError):
+        read_log(GOLDEN, None, True)  # type: ignore[misc]  # options are keyword-only
+    with pytest.raises(TypeError, match="limits must be a ScanLimits"):
+        scan_mcap(GOLDEN, limits={"max_chunk_bytes": 1})  # type: ignore[arg-type]
+
+
+def test_readers_align_by_step_not_by_log_time(tmp_path):
+    """Estimates stamped 3 ns after the truth, and both on a real time origin: the analysis is
+    unchanged (matching is by step); the Datasets carry the log times they were given."""
+    from _reencode import Profile, read_content, write_python
+    from mcap.records import Message
+
+    c = read_content(GOLDEN.read_bytes())
+    est = next(i for i, ch in c.channels.items() if ch.topic == "/frontal_points/estimate")
+    origin = 1_401_580_800 * 10**9  # 2014-06-01T00:00:00Z
+    c.messages = [Message(channel_id=m.channel_id, sequence=m.sequence,
+                          log_time=origin + m.log_time + (3 if m.channel_id == est else 0),
+                          publish_time=m.publish_time, data=m.data) for m in c.messages]
+    path = tmp_path / "stamped.mcap"
+    path.write_bytes(write_python(c, Profile("stamped", order="shuffled", seed=5)))
+    a, b = analyze_logs([path]), analyze_logs([GOLDEN])
+    np.testing.assert_array_equal(a.errors["rms_error"].values, b.errors["rms_error"].values)
+    log = open_log(path)
+    np.testing.assert_array_equal(log["/frontal_points/estimate"]["step"].values, np.arange(50))
+    assert log.time_range_ns[0] == origin
+    # a step missing from one topic only: named, never silently shifted
+    c2 = read_content(GOLDEN.read_bytes())
+    c2.messages = [m for m in c2.messages
+                   if not (m.channel_id == est and json.loads(m.data)["step"] == 17)]
+    c2.metadata = [m for m in c2.metadata if m.name != "mission_status"]  # an incomplete log ...
+    path2 = tmp_path / "gap.mcap"
+    path2.write_bytes(write_python(c2, Profile("gap")))
+    from pursuit_replay.analysis import read_estimates  # ... read as far as it goes
+
+    with pytest.raises(LogError, match="no usable time series|cover different steps"):
+        read_estimates(path2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedLogWarning)
+        gap = open_log(path2)
+    assert 17 not in gap["/frontal_points/estimate"]["step"].values
+    assert 17 in gap["/frontal_points/truth"]["step"].values
