@@ -176,7 +176,7 @@ def open_log(path: str | os.PathLike[str], *, limits: ScanLimits = DEFAULT_LIMIT
     """
     log = read_log(path, None, partial=True, limits=limits)
     p = Path(path)
-    model = _load_model(p, log.attachments.get(schema.MODEL_ATTACHMENT))
+    model = _load_model(p, log.attachments.get(schema.MODEL_ATTACHMENT), limits)
     return MissionLog(
         path=p,
         config=log.config,
@@ -195,16 +195,44 @@ def open_log(path: str | os.PathLike[str], *, limits: ScanLimits = DEFAULT_LIMIT
     )
 
 
-def _load_model(p: Path, data: bytes | None) -> dict[str, np.ndarray]:
+def _load_model(p: Path, data: bytes | None, limits: ScanLimits) -> dict[str, np.ndarray]:
+    """The plain arrays of a ``.npz`` attachment (no object arrays), each array's declared size checked
+    against its stored size and the cap before anything is allocated."""
     if data is None:
         return {}
+    import zipfile
+
+    where = f"{p}: attachment {schema.MODEL_ATTACHMENT}"
     try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            total = 0
+            for info in zf.infolist():
+                total += info.file_size
+                if info.file_size > limits.max_chunk_bytes or total > limits.max_chunk_bytes:
+                    raise LogError(f"{where} declares {total} bytes of arrays, more than the "
+                                   f"reader's cap of {limits.max_chunk_bytes}")
+                with zf.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                                   (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                    if read_header is None:
+                        raise LogError(f"{where}: array {info.filename!r} is in .npy format "
+                                       f"{version}, which this reader does not read")
+                    shape, _fortran, dtype = read_header(f, max_header_size=10_000)
+                    if dtype.hasobject:
+                        raise LogError(f"{where}: array {info.filename!r} holds Python objects; "
+                                       "only plain arrays are read")
+                    need = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                    if need > info.file_size:
+                        raise LogError(f"{where}: array {info.filename!r} declares shape {shape} "
+                                       f"({need} bytes) but stores {info.file_size} bytes")
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             return {key: npz[key] for key in npz.files}
+    except LogError:
+        raise
     except Exception as exc:  # BadZipFile, ValueError (object arrays are refused), OSError
         raise LogError(
-            f"{p}: attachment {schema.MODEL_ATTACHMENT} is not a plain-array .npz: "
-            f"{type(exc).__name__}: {exc}"
+            f"{where} is not a plain-array .npz: {type(exc).__name__}: {exc}"
         ) from exc
 
 

@@ -75,10 +75,10 @@ MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LENGTH = 1 + 8 + 8 + 8 + 4  # opcode, record length, summary_start, offset_start, crc
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
-_OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x09, 0x0C, 0x0F
+_OP_MESSAGE_INDEX, _OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x07, 0x09, 0x0C, 0x0F
 
 _REC = struct.Struct("<BQ")  # opcode, record length
-_MSG = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
+_HEAD = struct.Struct("<BQH")  # opcode, record length, and a message's channel id
 _MSG_HEADER = 2 + 4 + 8 + 8
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
@@ -105,7 +105,7 @@ class ScanLimits:
     max_file_bytes : int
         Largest file read (it is read whole).
     max_chunk_bytes : int
-        Largest declared uncompressed size of one chunk.
+        Largest declared uncompressed size of one chunk (and of the arrays of one attachment).
     max_decompressed_bytes : int
         Total uncompressed bytes of all chunks of one file.
     max_idle_records : int
@@ -113,9 +113,9 @@ class ScanLimits:
         (padding, private opcodes): a real log holds none; a crafted one can hold millions.
     """
 
-    max_file_bytes: int = 16 * 1024 * _MiB
+    max_file_bytes: int = 4 * 1024 * _MiB
     max_chunk_bytes: int = 512 * _MiB
-    max_decompressed_bytes: int = 32 * 1024 * _MiB
+    max_decompressed_bytes: int = 4 * 1024 * _MiB
     max_idle_records: int = 100_000
 
     def __post_init__(self) -> None:
@@ -349,87 +349,97 @@ class _Walker:
             self.buckets[cid] = [[], [], []] if wanted else None
 
     # -- records --------------------------------------------------------------------------------
-    def records(self, data: Any, start: int, stop: int, *, top: bool) -> int:
-        """Walk records in ``data[start:stop]``; returns where the walk ended.
+    def records(self, data: Any, start: int, stop: int) -> int:
+        """Walk the top-level records of ``data[start:stop]``; returns where the walk ended (the
+        end of the data-end record, or the footer). A record past ``stop`` is a cut."""
+        unpack_rec = _REC.unpack_from
+        off = start
+        while off < stop:
+            if off + 9 > stop:
+                raise _Cut()
+            op, length = unpack_rec(data, off)
+            body = off + 9
+            nxt = body + length
+            if nxt > stop:
+                raise _Cut()
+            if op == _OP_MESSAGE_INDEX:
+                pass
+            elif op == _OP_CHUNK:
+                self.chunk(off, body, nxt)
+            elif op == _OP_MESSAGE:
+                self.chunk_records(data, body - 9, nxt)
+            elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                self.definition(data, op, body, nxt)
+            elif op == _OP_METADATA:
+                name, q = _string(data, body, nxt)
+                meta, _ = _string_map(data, q, nxt)
+                old = self.metadata.get(name)
+                if old is not None and old != meta:
+                    raise _Corrupt(f"two {name!r} metadata records disagree")
+                self.metadata[name] = meta
+            elif op == _OP_ATTACHMENT:
+                self.attachment(data, body, nxt)
+            elif op == _OP_HEADER:
+                self.profile, q = _string(data, body, nxt)
+                self.library, _ = _string(data, q, nxt)
+            elif op == _OP_DATA_END:
+                if length < 4:
+                    raise _Corrupt("the data-end record is too short")
+                (crc,) = _U32.unpack_from(data, body)
+                if crc and zlib.crc32(memoryview(data)[:off]) != crc:
+                    raise LogError(
+                        f"{self.p}: corrupt MCAP: the data section fails its CRC check; "
+                        "re-record the mission"
+                    )
+                return nxt
+            elif op == _OP_FOOTER:
+                return off
+            # anything else (indexes, statistics, private opcodes) is skipped by its length
+            off = nxt
+        return off
 
-        At the top level a record past ``stop`` is a cut (:class:`_Cut`); inside a chunk it is
-        corruption. Top level also handles chunks, metadata, attachments and the data end.
-        """
-        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
-        buckets = self.buckets
+    def chunk_records(self, data: Any, start: int, stop: int) -> None:
+        """Walk the records of a decompressed chunk (or one top-level message): messages are
+        kept per channel as zero-copy views, definitions read, anything else counted as idle."""
+        unpack_rec, unpack_head, unpack_time = _REC.unpack_from, _HEAD.unpack_from, _U64.unpack_from
+        get = self.buckets.get
         view = memoryview(data)
         off = start
         count = self.count
-        try:
-            while off < stop:
-                if off + 9 > stop:
-                    if top:
-                        raise _Cut()
-                    raise _Corrupt("a record header runs past the end of its chunk")
-                op, length = unpack_rec(data, off)
-                body = off + 9
-                nxt = body + length
-                if nxt > stop:
-                    if top:
-                        raise _Cut()
-                    raise _Corrupt(f"a record (opcode {op:#x}) runs past the end of its chunk")
-                if op == _OP_MESSAGE:
-                    if length < _MSG_HEADER:
-                        raise _Corrupt("a message record is too short")
-                    cid, _seq, log_time = unpack_msg(data, body)
-                    b = buckets.get(cid, _UNDEFINED)
-                    if b is not None:
-                        if b is _UNDEFINED:  # a message before its channel: keep until defined
-                            b = buckets[cid] = [[], [], []]
-                        b[0].append(log_time)
-                        b[1].append(view[body + _MSG_HEADER : nxt])
-                        b[2].append(count)
-                    count += 1
-                elif op == _OP_SCHEMA or op == _OP_CHANNEL:
-                    self.definition(data, op, body, nxt)
-                elif not top:
-                    self.idle += 1
-                    if self.idle > self.limits.max_idle_records:
-                        raise LogError(
-                            f"{self.p}: its chunks hold more than {self.limits.max_idle_records} "
-                            "records that are neither messages nor definitions "
-                            "(ScanLimits.max_idle_records); refusing to walk them"
-                        )
-                elif op == _OP_CHUNK:
-                    self.count = count
-                    self.chunk(off, body, nxt)
-                    count = self.count
-                elif op == _OP_METADATA:
-                    name, q = _string(data, body, nxt)
-                    meta, _ = _string_map(data, q, nxt)
-                    old = self.metadata.get(name)
-                    if old is not None and old != meta:
-                        raise _Corrupt(f"two {name!r} metadata records disagree")
-                    self.metadata[name] = meta
-                elif op == _OP_ATTACHMENT:
-                    self.attachment(data, body, nxt)
-                elif op == _OP_HEADER:
-                    self.profile, q = _string(data, body, nxt)
-                    self.library, _ = _string(data, q, nxt)
-                elif op == _OP_DATA_END:
-                    if length < 4:
-                        raise _Corrupt("the data-end record is too short")
-                    (crc,) = _U32.unpack_from(data, body)
-                    if crc and zlib.crc32(view[:off]) != crc:
-                        raise LogError(
-                            f"{self.p}: corrupt MCAP: the data section fails its CRC check; "
-                            "re-record the mission"
-                        )
-                    self.count = count
-                    return nxt
-                elif op == _OP_FOOTER:
-                    self.count = count
-                    return off
-                # anything else (indexes, statistics, private opcodes) is skipped by length
-                off = nxt
-        finally:
-            self.count = count
-        return off
+        while off < stop:
+            if off + 11 <= stop:  # opcode, length and (for a message) its channel id at once
+                op, length, cid = unpack_head(data, off)
+            elif off + 9 <= stop:
+                (op, length), cid = unpack_rec(data, off), -1
+            else:
+                raise _Corrupt("a record header runs past the end of its chunk")
+            body = off + 9
+            nxt = body + length
+            if nxt > stop:
+                raise _Corrupt(f"a record (opcode {op:#x}) runs past the end of its chunk")
+            if op == _OP_MESSAGE:
+                if length < _MSG_HEADER:
+                    raise _Corrupt("a message record is too short")
+                b = get(cid, _UNDEFINED)
+                if b is not None:
+                    if b is _UNDEFINED:  # a message before its channel: keep until defined
+                        b = self.buckets[cid] = [[], [], []]
+                    b[0].append(unpack_time(data, body + 6)[0])
+                    b[1].append(view[body + _MSG_HEADER : nxt])
+                    b[2].append(count)
+                count += 1
+            elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                self.definition(data, op, body, nxt)
+            else:
+                self.idle += 1
+                if self.idle > self.limits.max_idle_records:
+                    raise LogError(
+                        f"{self.p}: its chunks hold more than {self.limits.max_idle_records} "
+                        "records that are neither messages nor definitions "
+                        "(ScanLimits.max_idle_records); refusing to walk them"
+                    )
+            off = nxt
+        self.count = count
 
     def attachment(self, data: Any, body: int, end: int) -> None:
         q = body + 16
@@ -447,63 +457,88 @@ class _Walker:
 
     def chunk(self, start: int, body: int, end: int) -> None:
         buf = self.buf
-        if body + _CHUNK_HEAD.size > end:
+        if body + _CHUNK_HEAD.size + 4 > end:
             raise _Corrupt("a chunk record is too short")
         _t0, _t1, usize, crc = _CHUNK_HEAD.unpack_from(buf, body)
-        compression, q = _string(buf, body + _CHUNK_HEAD.size, end)
-        records, _ = _blob(buf, q, end, _U64)
-        where = f"{self.p}: the chunk at byte {start}"
-        bad = f"{self.p}: corrupt MCAP: the chunk at byte {start}"
-        if usize > self.limits.max_chunk_bytes:
+        q = body + _CHUNK_HEAD.size
+        (n,) = _U32.unpack_from(buf, q)
+        q += 4
+        if q + n + 8 > end:
+            raise _Corrupt("a chunk record is too short")
+        compression = buf[q : q + n]
+        q += n
+        (rlen,) = _U64.unpack_from(buf, q)
+        q += 8
+        if q + rlen > end:
+            raise _Corrupt("a chunk's records run past its record")
+        limits = self.limits
+        if usize > limits.max_chunk_bytes:
             raise LogError(
-                f"{where} declares {usize} uncompressed bytes, more than the reader's cap of "
-                f"{self.limits.max_chunk_bytes} (ScanLimits.max_chunk_bytes)"
+                f"{self.p}: the chunk at byte {start} declares {usize} uncompressed bytes, more "
+                f"than the reader's cap of {limits.max_chunk_bytes} (ScanLimits.max_chunk_bytes)"
             )
         self.decompressed += usize
-        if self.decompressed > self.limits.max_decompressed_bytes:
+        if self.decompressed > limits.max_decompressed_bytes:
             raise LogError(
-                f"{self.p}: its chunks declare more than {self.limits.max_decompressed_bytes} "
+                f"{self.p}: its chunks declare more than {limits.max_decompressed_bytes} "
                 "uncompressed bytes in all (ScanLimits.max_decompressed_bytes)"
             )
-        data = self.decompress(bad, compression, records, usize)
-        if len(data) != usize:
-            raise LogError(
-                f"{bad} holds {len(data)} bytes once decompressed, not the {usize} it declares"
-            )
-        if crc and zlib.crc32(data) != crc:
-            raise LogError(f"{bad} fails its CRC check (re-record the mission)")
-        try:
-            self.records(data, 0, len(data), top=False)
-        except _Corrupt as exc:
-            raise LogError(f"{bad}: {exc}") from None
+        records = memoryview(buf)[q : q + rlen]
+        if compression == b"zstd":
+            zstd = self._zstd
+            if zstd is None:
+                import zstandard
 
-    def decompress(self, where: str, compression: str, records: Any, usize: int) -> Any:
-        if compression == "":
-            return records
-        if compression == "zstd":
-            import zstandard
-
-            if self._zstd is None:
-                self._zstd = zstandard.ZstdDecompressor()
+                zstd = self._zstd = zstandard.ZstdDecompressor()
             try:
-                if zstandard.frame_content_size(records) == usize:
-                    return self._zstd.decompress(records)  # allocates the declared (capped) size
-                # no or another content size in the frame: stream, stopping past the declared size
-                with self._zstd.stream_reader(records, read_across_frames=True) as r:
-                    return r.read(usize + 1)
-            except zstandard.ZstdError as exc:
-                raise LogError(f"{where} does not decompress (zstd: {exc})") from None
-        if compression == "lz4":
+                if zstd_frame_size(records) == usize:
+                    data = zstd.decompress(records)  # allocates the declared (capped) size
+                else:  # no or another size in the frame: stream, stopping past the declared size
+                    with zstd.stream_reader(records, read_across_frames=True) as r:
+                        data = r.read(usize + 1)
+            except zstd_error as exc:
+                raise LogError(f"{self._bad(start)} does not decompress (zstd: {exc})") from None
+        elif compression == b"":
+            data = records
+        else:
+            data = self.decompress(start, compression, records, usize)
+        if len(data) != usize:
+            raise LogError(f"{self._bad(start)} holds {len(data)} bytes once decompressed, not "
+                           f"the {usize} it declares")
+        if crc and zlib.crc32(data) != crc:
+            raise LogError(f"{self._bad(start)} fails its CRC check (re-record the mission)")
+        try:
+            self.chunk_records(data, 0, usize)
+        except _Corrupt as exc:
+            raise LogError(f"{self._bad(start)}: {exc}") from None
+
+    def _bad(self, start: int) -> str:
+        return f"{self.p}: corrupt MCAP: the chunk at byte {start}"
+
+    def decompress(self, start: int, compression: bytes, records: Any, usize: int) -> Any:
+        name = compression.decode("utf-8", "replace")
+        if name == "lz4":
             try:
                 import lz4.frame
             except ImportError:
-                raise LogError(f"{where} is lz4-compressed; install the lz4 package to read it") from None
+                raise LogError(f"{self.p}: the chunk at byte {start} is lz4-compressed; install "
+                               "the lz4 package to read it") from None
             try:
                 return lz4.frame.LZ4FrameDecompressor().decompress(bytes(records), max_length=usize + 1)
             except RuntimeError as exc:
-                raise LogError(f"{where} does not decompress (lz4: {exc})") from None
-        raise LogError(f"{where} uses compression {compression!r}, which this reader does not know "
-                       "(it reads zstd, lz4 and uncompressed chunks)")
+                raise LogError(f"{self._bad(start)} does not decompress (lz4: {exc})") from None
+        raise LogError(f"{self.p}: the chunk at byte {start} uses compression {name!r}, which this "
+                       "reader does not know (it reads zstd, lz4 and uncompressed chunks)")
+
+
+try:
+    from zstandard import ZstdError as zstd_error
+    from zstandard import frame_content_size as zstd_frame_size
+except ImportError:  # pragma: no cover - zstandard is a dependency
+    zstd_error = OSError
+
+    def zstd_frame_size(data: Any) -> int:
+        raise LogError("a chunk is zstd-compressed; install the zstandard package to read it")
 
 
 def scan_mcap(
@@ -544,7 +579,7 @@ def scan_mcap(
     w = _Walker(p, buf, topics, limits)
     truncated = False
     try:
-        end = w.records(buf, len(MAGIC), len(buf), top=True)
+        end = w.records(buf, len(MAGIC), len(buf))
     except _Cut:
         if whole:
             raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None

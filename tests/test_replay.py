@@ -323,7 +323,28 @@ def test_pickled_attachment_is_refused(golden_bytes, tmp_path):
 
     path = tmp_path / "pickle.mcap"
     path.write_bytes(rewrite(golden_bytes, attachment=pickled))
-    with pytest.raises(LogError, match=r"pickle.mcap: attachment model.npz .*allow_pickle=False"):
+    with pytest.raises(LogError, match=r"pickle.mcap: attachment model.npz: array 'A.npy' holds "
+                                       r"Python objects; only plain arrays are read"):
+        open_log(path)
+
+
+def test_attachment_array_sizes_are_checked_against_the_data(golden_bytes, tmp_path):
+    """An .npy header declaring 10**10 float64 over a few stored bytes is refused unallocated."""
+    import zipfile
+
+    def lying(_data):
+        buf = io.BytesIO()
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(
+            header, {"descr": "<f8", "fortran_order": False, "shape": (10**10,)})
+        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("A.npy", header.getvalue() + bytes(64))  # the header writes the magic
+        return buf.getvalue()
+
+    path = tmp_path / "lying.mcap"
+    path.write_bytes(rewrite(golden_bytes, attachment=lying))
+    with pytest.raises(LogError, match=r"lying.mcap: attachment model.npz: array 'A.npy' declares "
+                                       r"shape \(10000000000,\) \(80000000000 bytes\) but stores"):
         open_log(path)
 
 
