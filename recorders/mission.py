@@ -28,8 +28,7 @@ alone, not on the controller, so controllers are compared on the same losses (§
 
 from __future__ import annotations
 
-import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,13 +39,13 @@ from pursuit_replay import schema
 from pursuit_replay.errors import DesignError, PursuitError
 
 from .channels import ChannelName, make_channel, probability_vector
-from .controllers import ControllerDesign, ControllerName, design_controller
+from .controllers import ControllerDesign
 
 __all__ = [
     "Scenario",
     "MissionResult",
+    "MissionSpec",
     "run_mission",
-    "run_missions",
     "mission_config",
     "mission_attachments",
     "mission_seeds",
@@ -90,6 +89,8 @@ class Scenario:
     length_units, scalar_name, scalar_units : str
     field_snapshot : callable, optional
         ``field_snapshot(t) -> (x (nx,), y (ny,), phi (ny, nx))`` for ``/field``.
+    identification_members, excluded_members : tuple of int
+        Member positions that identified the models, and those left out as outliers.
     """
 
     dataset: str
@@ -109,6 +110,9 @@ class Scenario:
     scalar_name: str
     scalar_units: str
     field_snapshot: Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+    #: member positions that identified the models, and the outliers left out (P5)
+    identification_members: tuple[int, ...] = ()
+    excluded_members: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         truth = _frozen(self.truth_p_tilde)
@@ -266,50 +270,130 @@ def _check_seed(seed: Any) -> int:
     return int(seed)
 
 
+_CHANNELS = ("NC", "PC", "IL", "TL", "GE")
+
+
+@dataclass(frozen=True)
+class MissionSpec:
+    """What a mission is flown with, besides its scenario and its design (§6.2.2).
+
+    Built once per mission (:meth:`recorders.campaign.Campaign.spec`, or
+    :meth:`for_scenario`); the noise level is carried both ways, as the paper's axis value
+    ``r_phi_scaled`` = Rφ/mean(|G|)² and as the variance ``r_phi`` = Rφ in Φ² that the sensors
+    draw with, so it is scaled exactly once.
+
+    Attributes
+    ----------
+    channel : {"NC", "PC", "IL", "TL", "GE"}
+        The channel simulated.
+    alpha, beta : tuple of float
+        Command / sensor packet success probabilities (one per site, or one for all).
+    r_phi, r_phi_scaled : float
+        Scalar-measurement noise variance Rφ, and Rφ/mean(|G|)².
+    r_q, q_q : float
+        Navigation and vehicle process noise variances.
+    seed : int
+        Mission seed (see the module docstring for the spawned streams).
+    burst_length : float or None
+        Mean loss-burst length of the recipe's Gilbert–Elliott channel, in steps; used by the
+        ``GE`` channel only.
+    """
+
+    channel: ChannelName
+    alpha: tuple[float, ...]
+    beta: tuple[float, ...]
+    r_phi: float
+    r_phi_scaled: float
+    r_q: float = 0.01
+    q_q: float = 0.01
+    seed: int = 0
+    burst_length: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.channel not in _CHANNELS:
+            raise PursuitError(f"unknown channel {self.channel!r}; choose one of {_CHANNELS}")
+        for name in ("alpha", "beta"):
+            v = getattr(self, name)
+            vals = (v,) if np.ndim(v) == 0 else tuple(v)
+            object.__setattr__(self, name, tuple(float(x) for x in vals))
+        for name in ("r_phi", "r_phi_scaled", "r_q", "q_q"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise PursuitError(f"{name}={v!r} must be a number")
+            if not (np.isfinite(v) and v >= 0):
+                raise PursuitError(f"{name}={v!r} must be a finite variance ≥ 0")
+            object.__setattr__(self, name, float(v))
+        object.__setattr__(self, "seed", _check_seed(self.seed))
+        if self.burst_length is not None:
+            object.__setattr__(self, "burst_length", float(self.burst_length))
+
+    @classmethod
+    def for_scenario(
+        cls,
+        scenario: Scenario,
+        *,
+        channel: ChannelName,
+        alpha: Any,
+        beta: Any,
+        r_phi: float,
+        r_q: float = 0.01,
+        q_q: float = 0.01,
+        seed: int,
+        burst_length: float | None = None,
+    ) -> MissionSpec:
+        """A spec whose Rφ is given in Φ²; ``r_phi_scaled`` follows from the scenario's
+        mean(|G|)."""
+        return cls(channel=channel, alpha=alpha, beta=beta, r_phi=r_phi,
+                   r_phi_scaled=float(r_phi) / scenario.mean_abs_G**2, r_q=r_q, q_q=q_q,
+                   seed=seed, burst_length=burst_length)
+
+    @property
+    def channel_burst_length(self) -> float | None:
+        """The burst length the simulated channel takes (``None`` unless ``GE``)."""
+        return self.burst_length if self.channel == "GE" else None
+
+    def to_config(self) -> dict[str, Any]:
+        """This spec's keys of the mission configuration record (``alpha``/``beta`` as given;
+        :func:`mission_config` broadcasts them to the sites)."""
+        return {
+            "channel": self.channel,
+            "alpha": list(self.alpha),
+            "beta": list(self.beta),
+            "r_phi": self.r_phi,
+            "r_phi_scaled": self.r_phi_scaled,
+            "r_q": self.r_q,
+            "q_q": self.q_q,
+            "seeds": mission_seeds(self.seed),
+        }
+
+
 def mission_config(
-    scenario: Scenario,
-    design: ControllerDesign,
-    *,
-    channel: ChannelName,
-    alpha: Any,
-    beta: Any,
-    r_phi: float,
-    r_q: float = 0.01,
-    q_q: float = 0.01,
-    seed: int,
+    scenario: Scenario, design: ControllerDesign, spec: MissionSpec
 ) -> dict[str, Any]:
     """The configuration record of a mission: every key of ``schema.CONFIG_FIELDS``.
 
     Values are plain JSON-able Python objects (the recorder JSON-encodes each one).
     """
     n = scenario.n_sites
-    a = probability_vector("alpha", alpha, n)
-    b = probability_vector("beta", beta, n)
-    g = scenario.mean_abs_G
-    cfg = {
+    cfg = spec.to_config()
+    cfg["alpha"] = [float(v) for v in probability_vector("alpha", spec.alpha, n)]
+    cfg["beta"] = [float(v) for v in probability_vector("beta", spec.beta, n)]
+    cfg.update({
         "schema_version": schema.SCHEMA_VERSION,
         "package_version": _package_version,
         "dataset": scenario.dataset,
         "instance": scenario.instance,
         "controller": design.name,
-        "channel": channel,
         "n_sites": n,
         "n_steps": scenario.n_steps,
         "dt_s": scenario.dt_s,
-        "alpha": [float(v) for v in a],
-        "beta": [float(v) for v in b],
-        "r_phi": float(r_phi),
-        "r_phi_scaled": float(r_phi) / g**2,
-        "r_q": float(r_q),
-        "q_q": float(q_q),
         "vehicle_u_max": None if design.fleet.umax is None else float(design.fleet.umax),
-        "mean_abs_G": g,
+        "mean_abs_G": scenario.mean_abs_G,
         "identification_rms": scenario.identification_rms,
-        "seeds": mission_seeds(_check_seed(seed)),
         "length_units": scenario.length_units,
         "scalar_name": scenario.scalar_name,
         "scalar_units": scenario.scalar_units,
-    }
+    })
     missing = set(schema.CONFIG_FIELDS) - set(cfg)
     if missing:  # the schema grew a key this producer does not know
         raise PursuitError(f"mission config lacks schema keys {sorted(missing)}")
@@ -328,122 +412,81 @@ def _model_arrays(obj: Any, prefix: str) -> dict[str, np.ndarray]:
 
 
 def mission_attachments(
-    scenario: Scenario, design: ControllerDesign, *, channel: Any = None
+    scenario: Scenario, design: ControllerDesign, spec: MissionSpec
 ) -> dict[str, dict[str, np.ndarray]]:
-    """The ``model.npz`` attachment: identified models, controller gains, channel parameters."""
+    """The ``model.npz`` attachment: identified models, controller gains, channel parameters
+    and the identification split (it depends on the models and the design, never on the
+    instance, so one encoding serves every mission of a design)."""
     arrays: dict[str, np.ndarray] = {}
-    arrays.update(_model_arrays(scenario.model, "model_"))
-    arrays.update(_model_arrays(scenario.local_model, "local_"))
-    arrays.update(_model_arrays(scenario.exact, "exact_"))
-    arrays.update(design.to_arrays("controller_"))
-    if channel is not None:
-        arrays.update(channel.to_arrays("channel_"))
+    for name, value in (
+        *_model_arrays(scenario.model, "model_").items(),
+        *_model_arrays(scenario.local_model, "local_").items(),
+        *_model_arrays(scenario.exact, "exact_").items(),
+        *design.to_arrays("controller_").items(),
+    ):
+        # the recorder wants array names that are identifiers: "model.A" -> "model_A"
+        arrays[name.replace(".", "_")] = value
+    arrays["channel_alpha"] = np.asarray(spec.alpha, float)
+    arrays["channel_beta"] = np.asarray(spec.beta, float)
+    if spec.burst_length is not None:
+        arrays["channel_burst_length"] = np.asarray(spec.burst_length, float)
+    arrays["identification_members"] = np.asarray(scenario.identification_members, np.int64)
+    arrays["excluded_members"] = np.asarray(scenario.excluded_members, np.int64)
+    arrays["identification_rms"] = np.asarray(scenario.identification_rms, float)
+    arrays["mean_abs_G"] = np.asarray(scenario.mean_abs_G, float)
     return {schema.MODEL_ATTACHMENT: arrays}
 
 
 def run_mission(
     scenario: Scenario,
-    design: ControllerDesign | ControllerName,
-    *,
-    channel: ChannelName,
-    alpha: Any,
-    beta: Any,
-    r_phi: float,
-    r_q: float = 0.01,
-    q_q: float = 0.01,
-    seed: int,
+    design: ControllerDesign,
+    spec: MissionSpec,
     recorder: Any = None,
-    log_path: str | os.PathLike[str] | None = None,
+    *,
     record_field: bool = False,
-    burst_length: float | Sequence[float] | None = None,
 ) -> MissionResult:
     """Fly one closed-loop mission on the held-out instance and (optionally) record it.
 
     Parameters
     ----------
     scenario : Scenario
-    design : ControllerDesign or str
-        A design from :func:`~recorders.controllers.design_controller`, or a controller name
-        (then designed here from the scenario's models with these ``alpha, beta, r_phi, r_q,
-        q_q``; a sweep should design once and pass the design).
-    channel : {"NC", "PC", "IL", "TL", "GE"}
-        The channel simulated.
-    alpha, beta : array_like
-        ``(N,)`` command / sensor success probabilities of the channel (recorded for all).
-    r_phi : float
-        True scalar-measurement noise variance ``R_φ``.
-    r_q, q_q : float
-        True navigation and vehicle process noise variances.
-    seed : int
-        Mission seed (see the module docstring for the spawned streams).
+    design : ControllerDesign
+        A design from :func:`~recorders.controllers.design_controller` (a sweep designs once
+        per controller and noise level and passes the design to every instance).
+    spec : MissionSpec
+        Channel, α, β, noise variances, seed.
     recorder : MissionRecorder, optional
         An open recorder (built with :func:`mission_config` / :func:`mission_attachments`);
-        ``write_step`` is called once per step.
-    log_path : path, optional
-        Instead of ``recorder``: open a ``recorders.recorder.MissionRecorder`` at this path with
-        the right configuration and attachment, and close it (a failure leaves a closed log
-        with status failed).
+        ``write_step`` is called once per step. :func:`recorders.campaign.record_mission`
+        opens one and closes it.
     record_field : bool
-        Also write ``/field`` when the scenario has a ``field_snapshot`` (a caller's
-        ``recorder`` must then have been created with ``field_topic=True``).
-    burst_length : float, optional
-        GE channel only: mean loss-burst length in steps.
+        Also write ``/field`` when the scenario has a ``field_snapshot`` (the ``recorder``
+        must then have been created with ``field_topic=True``).
 
     Returns
     -------
     MissionResult
     """
-    if recorder is not None and log_path is not None:
-        raise PursuitError("give either recorder or log_path, not both")
-    seed = _check_seed(seed)
-    n, t_steps = scenario.n_sites, scenario.n_steps
-    alpha_v = probability_vector("alpha", alpha, n)
-    beta_v = probability_vector("beta", beta, n)
-    if isinstance(design, str):
-        design = design_controller(
-            design,  # type: ignore[arg-type]
-            model=scenario.model,
-            local_model=scenario.local_model,
-            exact=scenario.exact,
-            G=scenario.G,
-            r_phi=r_phi,
-            r_q=r_q,
-            q_q=q_q,
-            alpha=alpha_v,
-            beta=beta_v,
-        )
     if not isinstance(design, ControllerDesign):
-        raise PursuitError(
-            f"design must be a ControllerDesign or a name, got {type(design).__name__}"
-        )
+        raise PursuitError(f"design must be a ControllerDesign, got {type(design).__name__}")
+    if not isinstance(spec, MissionSpec):
+        raise PursuitError(f"spec must be a MissionSpec, got {type(spec).__name__}")
+    n = scenario.n_sites
+    alpha_v = probability_vector("alpha", spec.alpha, n)
+    beta_v = probability_vector("beta", spec.beta, n)
     if design.n_sites != n:
         raise DesignError(
             f"controller {design.name} was designed for N={design.n_sites} sites, the scenario "
             f"{scenario.dataset}/{scenario.instance} has N={n}"
         )
-    for name, v in (("r_phi", r_phi), ("r_q", r_q), ("q_q", q_q)):
-        if not (np.isfinite(v) and v >= 0):
-            raise PursuitError(f"{name}={v!r} must be a finite variance ≥ 0")
-    config = mission_config(
-        scenario, design, channel=channel, alpha=alpha_v, beta=beta_v,
-        r_phi=r_phi, r_q=r_q, q_q=q_q, seed=seed,
-    )
-    streams = np.random.SeedSequence(seed).spawn(4)
+    config = mission_config(scenario, design, spec)
+    streams = np.random.SeedSequence(spec.seed).spawn(4)
     chan = make_channel(
-        channel, n_sites=n, seed=streams[3], alpha=alpha_v, beta=beta_v,
-        burst_length=burst_length,
+        spec.channel, n_sites=n, seed=streams[3], alpha=alpha_v, beta=beta_v,
+        burst_length=spec.channel_burst_length,
     )
-    if log_path is not None:
-        from .recorder import MissionRecorder  # the log-contract engineer's module
-
-        with MissionRecorder(
-            log_path,
-            config,
-            attachments=mission_attachments(scenario, design, channel=chan),
-            field_topic=bool(record_field and scenario.field_snapshot is not None),
-        ) as rec:
-            return _fly(scenario, design, chan, streams, config, r_phi, r_q, q_q, rec, record_field)
-    return _fly(scenario, design, chan, streams, config, r_phi, r_q, q_q, recorder, record_field)
+    return _fly(scenario, design, chan, streams, config, spec.r_phi, spec.r_q, spec.q_q,
+                recorder, record_field)
 
 
 def _fly(
@@ -555,31 +598,6 @@ def _fly(
         if v.flags.writeable:
             v.setflags(write=False)
     return MissionResult(config=config, dt_s=scenario.dt_s, **out)
-
-
-def run_missions(
-    scenarios: Sequence[Scenario],
-    design: ControllerDesign,
-    *,
-    channel: ChannelName,
-    alpha: Any,
-    beta: Any,
-    r_phi: float,
-    r_q: float = 0.01,
-    q_q: float = 0.01,
-    seeds: Sequence[int],
-    burst_length: float | None = None,
-) -> list[MissionResult]:
-    """Run one design over several held-out scenarios (no recording), seed by seed."""
-    if len(seeds) != len(scenarios):
-        raise PursuitError(f"{len(scenarios)} scenarios but {len(seeds)} seeds")
-    return [
-        run_mission(
-            sc, design, channel=channel, alpha=alpha, beta=beta, r_phi=r_phi, r_q=r_q,
-            q_q=q_q, seed=s, burst_length=burst_length,
-        )
-        for sc, s in zip(scenarios, seeds)
-    ]
 
 
 def chained_mass_scenario(

@@ -370,8 +370,6 @@ class ScenarioSet:
     _truth: dict[int, tuple[np.ndarray, np.ndarray]] = field(
         default_factory=dict, repr=False, compare=False
     )
-    #: controller designs shared by the missions of this set, keyed by whoever designs them
-    designs: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
     _memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -440,6 +438,8 @@ class ScenarioSet:
             scalar_name=self.scalar_name,
             scalar_units=self.scalar_units,
             field_snapshot=snapshot if self.recipe.record_field else None,
+            identification_members=self.identification_members,
+            excluded_members=self.excluded_members,
         )
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -53,14 +53,25 @@ import sys
 import tempfile
 import threading
 import time
-import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 from pursuit_replay.errors import PursuitError, RecipeError
+
+from .campaign import (
+    LOCK_NAME,
+    PARTIAL_SUFFIX,
+    Campaign,
+    OutcomeStatus,
+    ResumePlan,
+    TaskOutcome,
+    check_mission_count,
+    lock_folder,
+)
+from .campaign import _failure_text, _one_line, _safe_target
 
 if TYPE_CHECKING:  # pragma: no cover
     from pursuit_replay.analysis import Analysis
@@ -73,39 +84,17 @@ __all__ = [
     "SweepResult",
     "default_workers",
     "plan_chunks",
-    "pending_tasks",
+    "LOCK_NAME",
     "run_chunks",
     "worker_context",
     "run_sweep",
     "analyze_folder",
 ]
 
-OutcomeStatus = Literal["complete", "failed", "lost"]
-
 #: upper bound on missions per chunk. A chunk is one design key whenever the sweep has enough
 #: keys to keep the workers balanced (the paper's 100 instances fit), because a design (up to
 #: ~0.2 s for the modified Riccati iterations) is made once per key and process.
 MAX_CHUNK = 100
-
-
-@dataclass(frozen=True)
-class TaskOutcome:
-    """What happened to one mission of a sweep.
-
-    ``status`` is ``complete`` (log closed with status complete), ``failed`` (the mission raised;
-    its log, if any, says why) or ``lost`` (the worker running it died before reporting).
-    ``name`` is the log's file name relative to the output directory; ``worker`` names the
-    process that ran it (diagnostics only: logs never depend on it).
-    """
-
-    name: str
-    status: OutcomeStatus
-    error: str | None = None
-    seconds: float = 0.0
-    #: who ran it: ``"pid:<process id>"`` (``""`` when unknown, e.g. lost)
-    worker: str = ""
-    #: CPU seconds the mission took in its process (wall ``seconds`` minus time not scheduled)
-    cpu_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -145,6 +134,8 @@ class SweepResult:
         Missions the (overridden) recipe expands to.
     n_kept : int
         Missions whose complete logs were found and left untouched.
+    n_stale : int
+        Missions whose complete log had another configuration (a recipe edit): recorded again.
     n_recorded : int
         Missions recorded (to a complete log) by this call.
     failures : tuple of TaskOutcome
@@ -176,6 +167,7 @@ class SweepResult:
     scheduler: str | None
     elapsed_s: float
     mission_cpu_s: float = 0.0
+    n_stale: int = 0
     analysis: Analysis | None = field(default=None, repr=False)
     table: str = field(default="", repr=False)
 
@@ -200,6 +192,8 @@ class SweepResult:
             f"sweep {self.recipe}: {self.n_tasks} missions, {self.n_kept} complete logs kept, "
             f"{self.n_recorded} recorded in {self.elapsed_s:.1f} s on {where}"
         )
+        if self.n_stale:
+            text += f" ({self.n_stale} stale logs of another configuration rerecorded)"
         if self.n_recorded:
             text += f" ({self.missions_per_s:.1f} missions/s)"
         text += f"; logs in {self.out_dir}"
@@ -319,8 +313,7 @@ PRELOAD: tuple[str, ...] = (
     "control", "pursuit_replay.replay", "pursuit_replay.analysis", "recorders.sweep",
     "recorders.recipes", "recorders.scenarios", "recorders.ensembles", "recorders.identification",
     "recorders.projector", "recorders.vehicles", "recorders.channels", "recorders.estimators",
-    "recorders.controllers", "recorders.mission", "recorders.recorder",
-    "recorders.commands.record",
+    "recorders.controllers", "recorders.mission", "recorders.recorder", "recorders.campaign",
 )
 
 #: every sweep worker runs its BLAS on one thread: missions are far too small to gain from more,
@@ -409,10 +402,19 @@ def _dask_chunk(
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.part-{os.getpid()}-{threading.get_ident()}")
-    tmp.write_bytes(data)
+def _write_atomic(out: Path, name: str, data: bytes) -> None:
+    """Store a log returned by a Dask worker: a temporary file beside it, renamed into place;
+    never through a symlink; a failed write leaves no partial file."""
+    path = _safe_target(out, name)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{threading.get_ident()}{PARTIAL_SUFFIX}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     os.replace(tmp, path)
 
 
@@ -650,24 +652,12 @@ def _run_dask(
             except Exception as exc:  # noqa: BLE001 - KilledWorker, a raising chunk, ...
                 outcomes, blobs = _lost(c, _one_line(exc)), {}
             for name, data in blobs.items():
-                _write_atomic(out / name, data)
+                _write_atomic(out, name, data)
             results.extend(outcomes)
             bar.update(outcomes)
     finally:
         client.close()
     return results
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}".strip()
-
-
-def _failure_text(exc: BaseException) -> str:
-    """A failed task's error as one line plus the innermost frame, for the sweep report."""
-    tb = traceback.extract_tb(exc.__traceback__)
-    where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
-    return _one_line(exc) + where
 
 
 # --------------------------------------------------------------------------------------------
@@ -683,140 +673,24 @@ def _recipe_key(recipe: Any) -> str:
     return "sweep-" + hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-@dataclass
-class _SweepState:
-    """A worker's state for one recipe: the scenario set, loaded once."""
-
-    recipe: Any
-    scenarios: Any
-
-
 def _sweep_setup(
     recipe: Any, instances: tuple[int, ...] = (), progress: bool = False
-) -> _SweepState:
-    """Worker setup: build (or load from the on-disk cache) the recipe's ScenarioSet once.
+) -> Campaign:
+    """Worker setup: the recipe's :class:`~recorders.campaign.Campaign`, its ScenarioSet built
+    (or loaded from the on-disk cache) once.
 
     The calling process builds it first with the instances to be flown, which fills the disk
     cache (projection, identification, every instance's truth FPs); pool and Dask workers then
     pass no instances and load each instance's truth from the cache on first use.
     """
-    from recorders.scenarios import build_scenarios
-
-    return _SweepState(
-        recipe, build_scenarios(recipe, instances=instances, progress=progress)
-    )
+    campaign = Campaign(recipe, progress=progress)
+    campaign.scenario_set(instances=instances)
+    return campaign
 
 
-def _sweep_chunk(state: _SweepState, tasks: Sequence[Any], out_dir: Path) -> list[TaskOutcome]:
-    """Record every mission of a chunk; one failure never stops the others."""
-    from recorders.commands.record import run_task
-
-    outcomes: list[TaskOutcome] = []
-    who = f"pid:{os.getpid()}"
-    for task in tasks:
-        t0, c0 = time.perf_counter(), time.process_time()
-        try:
-            run_task(task, state.scenarios, out_dir)
-        except Exception as exc:  # noqa: BLE001 - reported per task; its log says why
-            status, error = "failed", _failure_text(exc)
-        else:
-            status, error = "complete", None
-        outcomes.append(TaskOutcome(task.filename, status, error, time.perf_counter() - t0, who,
-                                    time.process_time() - c0))
-    return outcomes
-
-
-def _log_is_done(task: Any, path: Path) -> bool:
-    """True when ``path`` is a finished log of ``task``: readable, CRCs good, not truncated,
-    status ``complete``, and its configuration is the task's (controller, instance, channel and
-    mission seed) — the criteria of :func:`recorders.commands.record.missing_tasks`.
-
-    It reads only the metadata records and checks the MCAP data-section CRC (the whole file's
-    bytes before the summary), decompressing no chunk but the first: several times faster
-    than opening the log, which matters when a 7,000-mission sweep resumes.
-    """
-    from pursuit_replay.analysis import read_log_arrays
-    from pursuit_replay.errors import LogError
-
-    try:
-        log = read_log_arrays(path, (), messages=False, require=False)
-    except (LogError, OSError):
-        return False
-    except Exception:  # noqa: BLE001 - garbage that trips the reader otherwise: not done either
-        return False
-    cfg = log.config
-    seeds = cfg.get("seeds")
-    return (
-        log.status == "complete"
-        and not log.truncated
-        and cfg.get("controller") == task.controller
-        and cfg.get("instance") == task.instance
-        and cfg.get("channel") == task.channel
-        and isinstance(seeds, dict)
-        and seeds.get("mission") == task.seed
-    )
-
-
-def pending_tasks(
-    tasks: Iterable[Any], out_dir: str | os.PathLike[str], *, progress: bool = False
-) -> list[Any]:
-    """The tasks without a finished log in ``out_dir`` (see :func:`_log_is_done`), in order.
-
-    Missing, unreadable, corrupt (CRC), truncated, ``failed``, ``incomplete`` and stale logs
-    (another seed or configuration) make a task pending. ``progress`` shows a bar over the
-    logs checked (a resumed 7,000-mission sweep checks them all).
-    """
-    out = Path(out_dir)
-    tasks = list(tasks)
-    todo = []
-    iterator: Iterable[Any] = tasks
-    if progress and len(tasks) > 200:
-        from tqdm import tqdm
-
-        iterator = tqdm(tasks, desc="checking logs", unit="log", file=sys.stderr, leave=False)
-    for t in iterator:
-        p = out / t.filename
-        if not p.is_file() or not _log_is_done(t, p):
-            todo.append(t)
-    return todo
-
-
-LOCK_NAME = ".sweep.lock"
-
-
-@contextlib.contextmanager
-def _folder_lock(out: Path) -> Iterator[None]:
-    """Hold an exclusive lock on a sweep's output folder (two sweeps would write the same logs).
-
-    An advisory ``flock`` on ``out/.sweep.lock``, released when the sweep ends or its process
-    dies; where ``fcntl`` does not exist (Windows) there is no lock.
-    """
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        yield
-        return
-    path = out / LOCK_NAME
-    with open(path, "a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.seek(0)
-            holder = f.read().strip() or "another process"
-            raise PursuitError(
-                f"{out}: another sweep ({holder}) is writing to this folder; wait for it to end, "
-                f"or sweep into another --out folder"
-            ) from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"pid {os.getpid()}\n")
-        f.flush()
-        try:
-            yield
-        finally:
-            f.seek(0)
-            f.truncate()
-            fcntl.flock(f, fcntl.LOCK_UN)
+def _sweep_chunk(state: Campaign, tasks: Sequence[Any], out_dir: Path) -> list[TaskOutcome]:
+    """Record every mission of a chunk (one design): :meth:`Campaign.run_tasks`."""
+    return state.run_tasks(tasks, out_dir)
 
 
 def _task_key(task: Any) -> tuple[Any, ...]:
@@ -840,6 +714,8 @@ def run_sweep(
     seed: int | None = None,
     analyze: bool = True,
     max_chunk: int = MAX_CHUNK,
+    max_missions: int | None = None,
+    yes: bool = False,
 ) -> SweepResult:
     """Record every mission of a recipe that has no complete log yet, then analyze the logs.
 
@@ -870,6 +746,11 @@ def run_sweep(
         Run :mod:`pursuit_replay.analysis` over ``out_dir`` at the end.
     max_chunk : int
         Upper bound on missions per chunk.
+    max_missions : int, optional
+        Refuse a recipe expanding to more missions than this unless ``yes``
+        (:func:`recorders.campaign.check_mission_count`); ``None``: no limit.
+    yes : bool
+        Run however many missions the recipe expands to.
 
     Returns
     -------
@@ -892,10 +773,12 @@ def run_sweep(
     n_workers = 0 if scheduler is not None else (default_workers() if workers is None else int(workers))
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    check_mission_count(len(_recipes.expand(recipe)), max_missions=max_missions, yes=yes,
+                        interactive=False if not progress else None, what=recipe.origin)
     if scheduler is None:
         worker_context()  # the forkserver imports in the background while we prepare
 
-    with _folder_lock(out):
+    with lock_folder(out, command="sweep"):
         return _sweep_locked(recipe, out, n_workers=n_workers, scheduler=scheduler,
                              progress=progress, analyze=analyze, max_chunk=max_chunk)
 
@@ -906,26 +789,26 @@ def _sweep_locked(
 ) -> SweepResult:
     from recorders import recipes as _recipes
 
-    tasks = _recipes.expand(recipe)
-    todo = pending_tasks(tasks, out, progress=progress)
-    n_kept = len(tasks) - len(todo)
+    key = _recipe_key(recipe)
+    # the calling process's campaign: it checks the logs (resume by content) and builds the
+    # scenario cache once, so pool workers only load it
+    state: Campaign = _worker_state(WorkerSetup(_sweep_setup, (recipe, (), progress), key))
+    tasks = list(state.tasks)
+    plan: ResumePlan = state.plan(out, progress=progress)
+    todo = list(plan.todo)
+    n_kept = plan.kept
     t0 = time.perf_counter()
     outcomes: list[TaskOutcome] = []
     if todo:
-        # build the scenario cache once here, so pool workers only load it
-        # (the calling process works too, with the same state as the pool's workers)
         needed = tuple(sorted({int(t.instance) for t in todo}))
-        key = _recipe_key(recipe)
-        state = _worker_state(WorkerSetup(_sweep_setup, (recipe, needed, progress), key))
-        for k in needed:  # a state kept from an earlier call may lack some instances' truth
-            state.scenarios.truth(k)
+        state.scenario_set(instances=needed)
         chunks = plan_chunks(
             todo, key=_task_key, name=_task_name, workers=max(1, n_workers), max_chunk=max_chunk
         )
         by_name = {t.filename: t for t in todo}
 
         def still_missing(c: Chunk) -> Chunk | None:
-            left = pending_tasks([by_name[n] for n in c.names], out)
+            left = state.plan(out, [by_name[n] for n in c.names]).todo
             return Chunk(c.key, tuple(left), tuple(t.filename for t in left)) if left else None
 
         outcomes = run_chunks(
@@ -957,7 +840,7 @@ def _sweep_locked(
         out_dir=out, recipe=recipe.name, n_tasks=len(tasks), n_kept=n_kept,
         n_recorded=n_recorded, failures=failures, workers=n_workers, scheduler=scheduler,
         elapsed_s=elapsed, mission_cpu_s=sum(o.cpu_s for o in outcomes), analysis=analysis,
-        table=table,
+        table=table, n_stale=plan.stale,
     )
 
 

@@ -25,7 +25,7 @@ from recorders.controllers import (
     tcp_like_finite_horizon,
 )
 from recorders.estimators import FrontalPointModel
-from recorders.mission import chained_mass_scenario, run_mission
+from recorders.mission import MissionSpec, chained_mass_scenario, run_mission
 
 # --- closed forms ------------------------------------------------------------------------------
 
@@ -324,8 +324,10 @@ def _fly_all(cm, model, local, instances, r_phi_scaled=0.82):
         for k in instances:
             sc = chained_mass_scenario(cm, instance=k, model=model, local_model=local,
                                        identification_rms=1.0)
-            res = run_mission(sc, d, channel=PAPER_PAIRING[name][1], alpha=PAPER_ALPHA,
-                              beta=PAPER_BETA, r_phi=r_phi, seed=1000 + k)
+            spec = MissionSpec.for_scenario(sc, channel=PAPER_PAIRING[name][1],
+                                            alpha=PAPER_ALPHA, beta=PAPER_BETA, r_phi=r_phi,
+                                            seed=1000 + k)
+            res = run_mission(sc, d, spec)
             out.append(res.estimation_rms)
         errs[name] = np.array(out)
     return errs

@@ -16,13 +16,19 @@ from pursuit_replay import schema
 from pursuit_replay.errors import DesignError, PursuitError
 from recorders.channels import make_channel
 from recorders.controllers import design_controller
-from recorders.mission import MissionResult, Scenario, mission_config, run_mission
+from recorders.campaign import record_mission
+from recorders.mission import MissionResult, MissionSpec, Scenario, mission_config, run_mission
 from recorders.vehicles import integrator_vehicle
 
 N, T = 4, 60
 ALPHA = [0.7, 0.8, 0.6, 0.9]
 BETA = [0.6, 0.9, 0.7, 0.6]
 R_PHI = 0.05
+
+
+def _spec(sc, channel="IL", *, seed, alpha=ALPHA, beta=BETA, r_phi=R_PHI, burst_length=None):
+    return MissionSpec.for_scenario(sc, channel=channel, alpha=alpha, beta=beta, r_phi=r_phi,
+                                    seed=seed, burst_length=burst_length)
 
 
 def _models(seed=0):
@@ -101,7 +107,7 @@ def test_every_step_follows_the_physics_and_the_documented_streams(nonlinear):
     sc = _scenario(nonlinear=nonlinear)
     d = _design(sc, "all-or-none")
     seed = 31
-    res = run_mission(sc, d, channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=seed)
+    res = run_mission(sc, d, _spec(sc, seed=seed))
     ss = np.random.SeedSequence(seed).spawn(4)
     nu_phi = np.sqrt(R_PHI) * np.random.default_rng(ss[0]).standard_normal((T, N))
     nu_q = np.sqrt(0.01) * np.random.default_rng(ss[1]).standard_normal((T, N))
@@ -129,8 +135,7 @@ def test_every_step_follows_the_physics_and_the_documented_streams(nonlinear):
 
 def test_estimate_tracks_truth_better_than_doing_nothing():
     sc = _scenario()
-    res = run_mission(sc, _design(sc, "lower-bound"), channel="PC", alpha=ALPHA, beta=BETA,
-                      r_phi=R_PHI, seed=3)
+    res = run_mission(sc, _design(sc, "lower-bound"), _spec(sc, "PC", seed=3))
     truth_rms = np.sqrt(np.mean(sc.truth_p_tilde**2))
     assert res.estimation_rms < 0.6 * truth_rms
     # the reported std is the filter's: the normalised error is O(1)
@@ -142,30 +147,26 @@ def test_estimate_tracks_truth_better_than_doing_nothing():
 def test_speed_limit_saturates_commands():
     sc = _scenario()
     d = _design(sc, "lower-bound", vehicles=integrator_vehicle(umax=0.05))
-    res = run_mission(sc, d, channel="PC", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=3)
+    res = run_mission(sc, d, _spec(sc, "PC", seed=3))
     assert np.abs(res.u_commanded).max() <= 0.05 + 1e-15
     assert np.isclose(np.abs(res.u_commanded).max(), 0.05)
 
 
 def test_controllers_see_the_same_losses_for_the_same_seed():
     sc = _scenario()
-    a = run_mission(sc, _design(sc, "naive"), channel="IL", alpha=ALPHA, beta=BETA,
-                    r_phi=R_PHI, seed=5)
-    b = run_mission(sc, _design(sc, "mixed-loss"), channel="IL", alpha=ALPHA, beta=BETA,
-                    r_phi=R_PHI, seed=5)
+    a = run_mission(sc, _design(sc, "naive"), _spec(sc, seed=5))
+    b = run_mission(sc, _design(sc, "mixed-loss"), _spec(sc, seed=5))
     np.testing.assert_array_equal(a.sensor_delivered, b.sensor_delivered)
     np.testing.assert_array_equal(a.command_delivered, b.command_delivered)
     assert not np.allclose(a.u_commanded, b.u_commanded)
-    c = run_mission(sc, _design(sc, "naive"), channel="IL", alpha=ALPHA, beta=BETA,
-                    r_phi=R_PHI, seed=5)
+    c = run_mission(sc, _design(sc, "naive"), _spec(sc, seed=5))
     np.testing.assert_array_equal(a.p_tilde_hat, c.p_tilde_hat)  # deterministic
 
 
 def test_recorder_receives_every_topic_every_step():
     sc = _scenario()
     rec = FakeRecorder()
-    res = run_mission(sc, _design(sc), channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI,
-                      seed=2, recorder=rec, record_field=True)
+    res = run_mission(sc, _design(sc), _spec(sc, seed=2), rec, record_field=True)
     assert [s for s, _ in rec.steps] == list(range(T))
     for step, msgs in rec.steps:
         assert set(msgs) == set(schema.REQUIRED_TOPICS) | {"/field"}
@@ -185,7 +186,7 @@ def test_recorder_receives_every_topic_every_step():
 def test_config_has_every_schema_key():
     sc = _scenario()
     d = _design(sc)
-    cfg = mission_config(sc, d, channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=9)
+    cfg = mission_config(sc, d, _spec(sc, seed=9))
     assert list(cfg) == list(schema.CONFIG_FIELDS)
     assert cfg["controller"] == "naive" and cfg["n_sites"] == N and cfg["n_steps"] == T
     assert cfg["r_phi_scaled"] == pytest.approx(R_PHI / np.mean(np.abs(sc.G)) ** 2)
@@ -197,7 +198,7 @@ def test_config_has_every_schema_key():
 
 def test_design_by_name_and_result_table():
     sc = _scenario()
-    res = run_mission(sc, "loners", channel="NC", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=1)
+    res = run_mission(sc, _design(sc, "loners"), _spec(sc, "NC", seed=1))
     assert res.config["controller"] == "loners"
     assert res.sensor_delivered.all() and res.command_delivered.all()
     ds = res.to_xarray()
@@ -209,8 +210,8 @@ def test_design_by_name_and_result_table():
 @pytest.mark.parametrize("channel", ["TL", "GE"])
 def test_other_channels_fly(channel):
     sc = _scenario()
-    res = run_mission(sc, _design(sc, "all-or-none"), channel=channel, alpha=ALPHA, beta=BETA,
-                      r_phi=R_PHI, seed=4, burst_length=5.0 if channel == "GE" else None)
+    res = run_mission(sc, _design(sc, "all-or-none"),
+                      _spec(sc, channel, seed=4, burst_length=5.0 if channel == "GE" else None))
     assert isinstance(res, MissionResult) and np.isfinite(res.p_tilde_hat).all()
     if channel == "TL":
         assert np.all(res.sensor_delivered == res.sensor_delivered[:, :1])
@@ -227,8 +228,7 @@ def test_nan_measurement_is_a_lost_row():
         return phi
 
     sc = _scenario(measure=holes)
-    res = run_mission(sc, _design(sc, "lower-bound"), channel="PC", alpha=ALPHA, beta=BETA,
-                      r_phi=R_PHI, seed=4)
+    res = run_mission(sc, _design(sc, "lower-bound"), _spec(sc, "PC", seed=4))
     assert np.isnan(res.z_phi[::3, 1]).all()
     assert np.isfinite(res.p_tilde_hat).all() and np.isfinite(res.u_commanded).all()
 
@@ -236,39 +236,39 @@ def test_nan_measurement_is_a_lost_row():
 def test_bad_inputs_are_named():
     sc = _scenario()
     d = _design(sc)
-    kw = dict(alpha=ALPHA, beta=BETA, r_phi=R_PHI)
     with pytest.raises(PursuitError, match="seed"):
-        run_mission(sc, d, channel="IL", seed=-3, **kw)
-    with pytest.raises(DesignError, match="unknown channel"):
-        run_mission(sc, d, channel="WIFI", seed=1, **kw)
+        _spec(sc, seed=-3)
+    with pytest.raises(PursuitError, match="unknown channel"):
+        _spec(sc, "WIFI", seed=1)
+    for bad in (float("inf"), float("nan"), -1.0):
+        with pytest.raises(PursuitError, match="r_phi"):
+            _spec(sc, seed=1, r_phi=bad)
     with pytest.raises(DesignError, match="alpha"):
-        run_mission(sc, d, channel="IL", seed=1, alpha=[0.5] * 3, beta=BETA, r_phi=R_PHI)
-    with pytest.raises(PursuitError, match="either recorder or log_path"):
-        run_mission(sc, d, channel="IL", seed=1, recorder=FakeRecorder(), log_path="x.mcap",
-                    **kw)
+        run_mission(sc, d, _spec(sc, seed=1, alpha=[0.5] * 3))
+    with pytest.raises(PursuitError, match="ControllerDesign"):
+        run_mission(sc, "naive", _spec(sc, seed=1))
+    with pytest.raises(PursuitError, match="MissionSpec"):
+        run_mission(sc, d, {"channel": "IL"})
     other = design_controller("naive", model=sc.model, G=np.ones(N), r_phi=R_PHI)
     small = Scenario(**{**sc.__dict__, "truth_p_tilde": sc.truth_p_tilde[:, :3],
                         "p_bar": sc.p_bar[:, :3], "g_n": sc.g_n[:, :3], "G": sc.G[:, :3]})
     with pytest.raises(DesignError, match="designed for N=4"):
-        run_mission(small, other, channel="IL", seed=1, alpha=ALPHA[:3], beta=BETA[:3],
-                    r_phi=R_PHI)
+        run_mission(small, other, _spec(small, seed=1, alpha=ALPHA[:3], beta=BETA[:3]))
     with pytest.raises(PursuitError, match="p_bar has shape"):
         Scenario(**{**sc.__dict__, "p_bar": sc.p_bar[:, :, :1]})
     with pytest.raises(TypeError):
-        run_mission(sc, d, channel="IL", seed=1, colour="red", **kw)
+        run_mission(sc, d, _spec(sc, seed=1), colour="red")
 
 
 # --- the real recorder and reader (other engineers' modules) ---------------------------------
 
 
 def test_log_round_trip_every_topic_and_dropped_commands(tmp_path):
-    pytest.importorskip("recorders.recorder")
-    replay = pytest.importorskip("pursuit_replay.replay")
+    from pursuit_replay import replay
     sc = _scenario()
     d = _design(sc, "all-or-none")
     path = tmp_path / "m.mcap"
-    res = run_mission(sc, d, channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=12,
-                      log_path=path, record_field=True)
+    res = record_mission(sc, d, _spec(sc, seed=12), path, record_field=True)
     log = replay.open_log(path)
     assert log.status == "complete"
     assert set(schema.REQUIRED_TOPICS) | {"/field"} <= set(log.topics)
@@ -290,8 +290,7 @@ def test_log_round_trip_every_topic_and_dropped_commands(tmp_path):
 
 
 def test_failed_mission_leaves_a_closed_log_saying_why(tmp_path):
-    pytest.importorskip("recorders.recorder")
-    replay = pytest.importorskip("pursuit_replay.replay")
+    from pursuit_replay import replay
     sc0 = _scenario()
 
     def broken(t, pos):
@@ -302,8 +301,7 @@ def test_failed_mission_leaves_a_closed_log_saying_why(tmp_path):
     sc = _scenario(measure=broken)
     path = tmp_path / "failed.mcap"
     with pytest.raises(RuntimeError, match="sensor fault"):
-        run_mission(sc, _design(sc), channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI,
-                    seed=1, log_path=path)
+        record_mission(sc, _design(sc), _spec(sc, seed=1), path)
     log = replay.open_log(path)
     assert log.status == "failed"
     assert "sensor fault" in (log.error or "")

@@ -347,7 +347,7 @@ def test_truth_of_field_instances_is_cached(front, monkeypatch):
 def test_record_demo_end_to_end(tmp_path, capsys):
     from pursuit_replay.cli import main
     from pursuit_replay.replay import open_log
-    from recorders.commands.record import missing_tasks
+    from recorders.campaign import Campaign
 
     out = tmp_path / "logs"
     rc = main(["record", "demo", "--instances", "1", "--out", str(out)])
@@ -375,21 +375,29 @@ def test_record_demo_end_to_end(tmp_path, capsys):
         assert "model_A" in log.model and "local_A" in log.model and "controller_name" in log.model
         est = log["/frontal_points/estimate"]
         assert est.sizes["time"] == recipe.dataset.steps and est.sizes["site"] == 8
-    assert missing_tasks(tasks, out) == []
+    assert Campaign(recipe, progress=False).plan(out).todo == ()
 
 
-def test_missing_tasks_reruns_truncated_failed_and_stale_logs(tmp_path):
-    from recorders.commands.record import missing_tasks, run_task
+def test_resume_reruns_truncated_failed_and_stale_logs(tmp_path):
+    from recorders.campaign import Campaign
 
     recipe = R.apply_overrides(R.load_recipe("demo"), instances=1, controllers=["loners", "naive"],
                                r_phi=[0.82])
     tasks = R.expand(recipe)
     sset = S.build_scenarios(recipe, progress=False)
+    campaign = Campaign(recipe, scenarios=sset)
     out = tmp_path / "logs"
-    paths = [run_task(t, sset, out) for t in tasks]
+
+    def missing_tasks(tasks, out):
+        return list(campaign.plan(out, tasks).todo)
+
+    def run_task(task, out):
+        return campaign.record(task, out)[0]
+
+    paths = [run_task(t, out) for t in tasks]
     assert missing_tasks(tasks, out) == []
     # same seed, same task: byte-identical log (nothing depends on the wall clock or the order)
-    again = run_task(tasks[0], sset, tmp_path / "again")
+    again = run_task(tasks[0], tmp_path / "again")
     assert again.read_bytes() == paths[0].read_bytes()
     # a cut log is truncated -> rerun
     data = paths[0].read_bytes()
@@ -407,7 +415,7 @@ def test_gilbert_elliott_recipe_records_bursty_missions(chained, tmp_path):
     import dataclasses
 
     from pursuit_replay.replay import open_log
-    from recorders.commands.record import run_task
+    from recorders.campaign import Campaign
 
     recipe, sset = chained
     ge = dataclasses.replace(
@@ -416,8 +424,9 @@ def test_gilbert_elliott_recipe_records_bursty_missions(chained, tmp_path):
         channel=dataclasses.replace(recipe.channel, lossy="GE", burst_length=6.0),
     )
     ge_set = dataclasses.replace(sset, recipe=ge)  # same identification, other channel
+    campaign = Campaign(ge, scenarios=ge_set)
     for task in R.expand(R.apply_overrides(ge, instances=1)):
-        log = open_log(run_task(task, ge_set, tmp_path))
+        log = open_log(campaign.record(task, tmp_path)[0])
         assert log.config["channel"] == ("GE" if task.controller == "naive" else "PC")
         if task.controller == "naive":
             assert float(log.model["channel_burst_length"]) == 6.0
@@ -447,7 +456,7 @@ def test_a_netcdf_ensemble_recipe_records_field_missions(front, tmp_path):
     """A recipe naming a NetCDF file: loaded by load_ensemble, same scenarios as in memory, and a
     field mission records every topic including the decimated /field."""
     from pursuit_replay.replay import open_log
-    from recorders.commands.record import run_task
+    from recorders.campaign import Campaign
 
     ds, coeffs, _, _, in_memory = front
     ds.to_netcdf(tmp_path / "front.nc", engine="h5netcdf")
@@ -481,8 +490,9 @@ r_phi = [0.82]
     k = recipe.split.simulation[0]
     np.testing.assert_allclose(from_file.p_bar, in_memory.p_bar, rtol=0, atol=1e-12)
     np.testing.assert_allclose(from_file.truth(k)[0], in_memory.truth(k)[0], rtol=0, atol=1e-12)
+    campaign = Campaign(recipe, scenarios=from_file)
     for task in R.expand(recipe):
-        log = open_log(run_task(task, from_file, tmp_path / "logs"))
+        log = open_log(campaign.record(task, tmp_path / "logs")[0])
         assert log.status == "complete" and not log.truncated
         assert set(schema.REQUIRED_TOPICS) | {"/field"} == set(log.topics)
         fld = log["/field"]

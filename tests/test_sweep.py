@@ -328,16 +328,15 @@ def test_resume_reruns_exactly_the_damaged_logs(tiny, tmp_path):
     assert _stats(out) == after
 
 
-def test_pending_tasks_agrees_with_the_recorder_s_missing_tasks(tiny, tmp_path):
-    # two independent completeness checks (metadata + data-section CRC here; a full replay
-    # in recorders.commands.record) must give the same verdicts
+def test_resume_plan_agrees_with_a_full_replay_of_each_log(tiny, tmp_path):
+    # two independent completeness checks (metadata + data-section CRC in the plan; a full
+    # replay with open_log here) must give the same verdicts
     import shutil
 
-    from recorders import recipes
-    from recorders.commands.record import missing_tasks
-    from recorders.sweep import pending_tasks
-
+    from pursuit_replay.errors import LogError
     from pursuit_replay.replay import open_log
+    from recorders import recipes
+    from recorders.campaign import Campaign
     from recorders.recorder import MissionRecorder
 
     out = tmp_path / "logs"
@@ -352,11 +351,26 @@ def test_pending_tasks_agrees_with_the_recorder_s_missing_tasks(tiny, tmp_path):
         with MissionRecorder(out / failed, config):
             raise RuntimeError("boom")
     assert open_log(out / failed).status == "failed"
-    assert sorted(t.filename for t in pending_tasks(tasks, out)) == sorted([*damaged, failed])
-    assert pending_tasks(tasks, out) == missing_tasks(tasks, out)
-    # another seed: every log is stale
-    stale = recipes.expand(recipes.apply_overrides(recipe, seed=8))
-    assert pending_tasks(stale, out) == missing_tasks(stale, out) == stale
+
+    def replayed_not_done(task):
+        try:
+            log = open_log(out / task.filename)
+        except (LogError, OSError):
+            return True
+        return log.status != "complete" or log.truncated
+
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(tiny["root"] / "cache"))
+        campaign = Campaign(recipe)
+        plan = campaign.plan(out)
+        assert sorted(t.filename for t in plan.todo) == sorted([*damaged, failed])
+        assert list(plan.todo) == [t for t in tasks if replayed_not_done(t)]
+        assert (plan.kept, plan.stale) == (len(tasks) - 4, 0)
+        # another seed: every complete log is stale, and the plan says so
+        reseeded = recipes.apply_overrides(recipe, seed=8)
+        plan8 = Campaign(reseeded).plan(out)
+        assert list(plan8.todo) == recipes.expand(reseeded)
+        assert plan8.stale == len(tasks) - 4 and plan8.kept == 0
 
 
 def test_two_pool_processes_write_the_same_bytes_as_one(tiny, tmp_path):
@@ -445,7 +459,7 @@ def test_a_folder_takes_one_sweep_at_a_time(tiny, tmp_path):
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # "another sweep" holds the folder
         f.write("pid 12345\n")
         f.flush()
-        with pytest.raises(PursuitError, match="another sweep \\(pid 12345\\) is writing"):
+        with pytest.raises(PursuitError, match="another pursuit-replay run \\(pid 12345\\) is writing"):
             run_sweep(tiny["recipe"], out_dir=tmp_path, workers=1, progress=False)
     assert not list(tmp_path.rglob("*.mcap"))
 

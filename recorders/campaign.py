@@ -1,0 +1,691 @@
+"""Campaigns: recipe → scenarios → tasks → logs, the orchestration behind ``record`` and ``sweep``.
+
+The paper's study (§6.2.2, Fig. 10) is a grid of closed-loop missions (§4.3–4.4, §6.1), one MCAP
+log each. This module owns everything between a validated recipe and those logs, so that the
+commands only parse arguments and show progress, and a script or a notebook can do the same in
+a few lines:
+
+* :class:`Campaign` — one recipe's task list (:func:`recorders.recipes.expand`), its
+  :class:`~recorders.scenarios.ScenarioSet` (built once, from the on-disk cache), a typed cache
+  of controller designs and of their encoded ``model.npz`` attachments (one per controller and
+  noise level, shared by every instance), one :class:`~recorders.mission.MissionSpec` per task
+  (the Rφ scaling is done here, once), and :meth:`Campaign.run_tasks`, the one call that flies a
+  chunk of tasks sharing a design (a sweep worker calls it, and so can a batched engine);
+* :func:`record_mission` — fly one mission and write its log to a temporary name in the target
+  folder, renamed into place when the log is closed; never through a symlink; a write failure
+  (disk full, a file-size limit) removes the partial file;
+* **resume by content** (:meth:`Campaign.plan`) — a log is kept only if it is complete and its
+  recorded configuration equals the task's in every field that changes a mission: dataset,
+  instance, controller, channel, mission seed, α, β, Rφ/mean(|G|)², R_q, Q_q, the recipe's
+  content hash (``recipe_sha256``), the hash of the models and the design (``model_sha256``, the
+  SHA-256 of the ``model.npz`` attachment), package and schema version. Other logs are
+  *stale* and are recorded again;
+* :func:`lock_folder` — one advisory lock per output folder (``.pursuit-replay.lock``), for
+  every command that writes logs there; released on any exit (the kernel drops an ``flock``
+  when its process dies, so a dead process never leaves a stale lock);
+* :func:`check_mission_count` — a recipe that expands to more than ``max_missions`` missions
+  needs an explicit yes.
+
+The only reading of a log's configuration and status done here is :func:`read_log_status`.
+
+References
+----------
+Reed, B. & Hover, F. (2014). Oceanographic pursuit: Networked control of multiple vehicles
+tracking dynamic ocean features. *Methods in Oceanography* 10, 21–43, §4.3–4.4, §6.1–6.2.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import hashlib
+import json
+import os
+import sys
+import time
+import traceback
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pursuit_replay.errors import PursuitError, RecipeError
+
+from .mission import MissionResult, MissionSpec, Scenario, mission_attachments, mission_config
+from .mission import run_mission as _run_mission
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .controllers import ControllerDesign
+    from .recipes import MissionTask, Recipe
+    from .scenarios import ScenarioSet
+
+__all__ = [
+    "MissionSpec",
+    "TaskOutcome",
+    "OutcomeStatus",
+    "LogStatus",
+    "ResumePlan",
+    "Campaign",
+    "record_mission",
+    "read_log_status",
+    "recipe_sha256",
+    "lock_folder",
+    "check_out_dir",
+    "check_mission_count",
+    "LOCK_NAME",
+    "PARTIAL_SUFFIX",
+    "DEFAULT_MAX_MISSIONS",
+    "FolderLockedError",
+]
+
+OutcomeStatus = Literal["complete", "failed", "lost"]
+
+#: the lock file every log-writing command holds in its output folder
+LOCK_NAME = ".pursuit-replay.lock"
+#: a log being written is ``.<name>.<pid>.partial`` beside its final name
+PARTIAL_SUFFIX = ".partial"
+#: recipes expanding to more missions than this need an explicit yes (``--yes``)
+DEFAULT_MAX_MISSIONS = 20_000
+
+#: errno values that mean "the environment", not "the input": disk full, file too large, ...
+_ENVIRONMENT_ERRNOS = frozenset(
+    e for e in (getattr(errno, n, None) for n in ("ENOSPC", "EFBIG", "EDQUOT", "EIO", "EROFS"))
+    if e is not None
+)
+
+
+class FolderLockedError(PursuitError):
+    """Another process holds the output folder's lock."""
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """What happened to one mission of a campaign.
+
+    ``status`` is ``complete`` (log closed with status complete), ``failed`` (the mission raised;
+    its log, if any, says why) or ``lost`` (the worker running it died before reporting).
+    ``name`` is the log's file name relative to the output directory; ``worker`` names the
+    process that ran it (diagnostics only: logs never depend on it).
+    """
+
+    name: str
+    status: OutcomeStatus
+    error: str | None = None
+    seconds: float = 0.0
+    #: who ran it: ``"pid:<process id>"`` (``""`` when unknown, e.g. lost)
+    worker: str = ""
+    #: CPU seconds the mission took in its process (wall ``seconds`` minus time not scheduled)
+    cpu_s: float = 0.0
+    #: RMS of p̃̂ − p̃ over time, averaged across sites, over the identification RMS (Fig. 10)
+    normalised_rms: float | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# Reading a log's configuration and status (the one place resume reads logs)
+
+
+@dataclass(frozen=True)
+class LogStatus:
+    """A log's configuration and status, as resume needs them.
+
+    ``error`` is set when the file could not be read as a log at all (then ``config`` is
+    empty and ``status`` is ``"unreadable"``).
+    """
+
+    config: dict[str, Any]
+    status: str
+    truncated: bool
+    steps_recorded: int | None = None
+    error: str | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.error is None and self.status == "complete" and not self.truncated
+
+
+def read_log_status(path: str | os.PathLike[str]) -> LogStatus:
+    """The configuration and status of one log, reading only its metadata records.
+
+    Built on the analyzer's filtered reader (metadata only, data-section CRC checked); any
+    failure to read is an ``unreadable`` status, never an exception.
+    """
+    from pursuit_replay.analysis import read_log_arrays
+
+    try:
+        log = read_log_arrays(path, (), messages=False, require=False)
+    except Exception as exc:  # noqa: BLE001 - any file that is not a good log: not done
+        return LogStatus({}, "unreadable", False, None, f"{type(exc).__name__}: {exc}")
+    steps = log.steps_recorded if isinstance(log.steps_recorded, int) else None
+    return LogStatus(dict(log.config), str(log.status), bool(log.truncated), steps)
+
+
+# --------------------------------------------------------------------------------------------
+# Content hashes
+
+
+#: recipe fields that choose *which* missions run, or describe the recipe, not how a mission
+#: runs: left out of :func:`recipe_sha256` (the tasks' own values are compared one by one), so
+#: adding a controller, a noise level or an instance keeps the logs already recorded
+_SELECTION_FIELDS = ("origin", "description", "controllers", "seed")
+
+
+def recipe_sha256(recipe: Recipe) -> str:
+    """SHA-256 (hex) of a recipe's content that shapes its missions.
+
+    Everything in :meth:`Recipe.to_dict` except where the recipe came from, its description,
+    its controller list, its noise levels, its held-out instances and its base seed (each
+    mission's controller, noise level, instance and seed are compared on their own).
+    """
+    d = recipe.to_dict()
+    for k in _SELECTION_FIELDS:
+        d.pop(k, None)
+    d["noise"] = {k: v for k, v in d["noise"].items() if k != "r_phi_scaled"}
+    d["split"] = {k: v for k, v in d["split"].items() if k != "simulation"}
+    blob = json.dumps(d, sort_keys=True, default=str, allow_nan=True).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Paths: never through a symlink, never outside the output folder
+
+
+def check_out_dir(out: str | os.PathLike[str]) -> Path:
+    """The output folder, created if need be; refuses a path that is a file (or a dangling
+    symlink) before any work is done."""
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise RecipeError(f"--out {p}: is a file, not a folder; give a folder for the logs")
+    if p.is_symlink() and not p.exists():
+        raise RecipeError(f"--out {p}: is a dangling symlink; give a folder for the logs")
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _safe_target(out: Path, relative: str) -> Path:
+    """``out / relative`` with its folders created; refuses a symlink or a non-folder on the
+    way (a planted link must never redirect a log outside ``out``)."""
+    parts = Path(relative).parts
+    if not parts or Path(relative).is_absolute() or ".." in parts:
+        raise PursuitError(f"{relative!r}: not a relative log path")
+    here = out
+    for name in parts[:-1]:
+        here = here / name
+        if here.is_symlink():
+            raise PursuitError(f"{here}: is a symlink; refusing to write a log through it")
+        if here.exists() and not here.is_dir():
+            raise PursuitError(f"{here}: is a file where a folder of logs belongs")
+        here.mkdir(exist_ok=True)
+    return here / parts[-1]
+
+
+def _partial_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}{PARTIAL_SUFFIX}")
+
+
+def is_environment_error(exc: BaseException) -> bool:
+    """True for an OS error that says the machine cannot take the output (disk full, a file
+    size limit, a read-only file system): the run stops rather than failing every mission."""
+    return isinstance(exc, OSError) and exc.errno in _ENVIRONMENT_ERRNOS
+
+
+# --------------------------------------------------------------------------------------------
+# One mission
+
+
+def record_mission(
+    scenario: Scenario,
+    design: ControllerDesign,
+    spec: MissionSpec,
+    out: str | os.PathLike[str],
+    *,
+    attachment: bytes | None = None,
+    record_field: bool = False,
+    extra_config: dict[str, Any] | None = None,
+) -> MissionResult:
+    """Fly one mission and record it to the log file ``out``.
+
+    The log is written to ``.<name>.<pid>.partial`` beside ``out`` (created exclusively, never
+    through a symlink) and renamed to ``out`` once closed, so ``out`` is either absent, an
+    older log, or a finished one. A mission that raises leaves a closed log with status
+    ``failed`` and the error text at ``out``, and the exception propagates; a write failure
+    (disk full, a file-size limit) removes the partial file instead.
+
+    Parameters
+    ----------
+    scenario, design, spec
+        As :func:`recorders.mission.run_mission`.
+    out : path
+        The ``.mcap`` file to write; its folder must exist.
+    attachment : bytes, optional
+        The encoded ``model.npz`` (:func:`recorders.recorder.npz_bytes`), when the caller shares
+        one encoding between missions of a design; by default it is built here.
+    record_field : bool
+        Also write ``/field`` when the scenario has a snapshot.
+    extra_config : dict, optional
+        Keys added to the mission configuration (a campaign adds its content hashes).
+    """
+    from pursuit_replay import schema
+
+    from .recorder import MissionRecorder, npz_bytes
+
+    target = Path(out)
+    if attachment is None:
+        arrays = mission_attachments(scenario, design, spec)[schema.MODEL_ATTACHMENT]
+        attachment = npz_bytes(schema.MODEL_ATTACHMENT, arrays)
+    config = mission_config(scenario, design, spec)
+    if extra_config:
+        config.update(extra_config)
+    want_field = bool(record_field and scenario.field_snapshot is not None)
+    tmp = _partial_name(target)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    os.close(fd)
+    try:
+        with MissionRecorder(tmp, config, attachments={schema.MODEL_ATTACHMENT: attachment},
+                             field_topic=want_field) as rec:
+            result = _run_mission(scenario, design, spec, rec, record_field=want_field)
+    except BaseException as exc:
+        if is_environment_error(exc) or isinstance(exc, KeyboardInterrupt) or not tmp.is_file():
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        else:  # a closed log that says why the mission failed
+            os.replace(tmp, target)
+        raise
+    os.replace(tmp, target)
+    return result
+
+
+# --------------------------------------------------------------------------------------------
+# Resume
+
+
+@dataclass(frozen=True)
+class ResumePlan:
+    """Which tasks of a campaign need recording in an output folder.
+
+    ``todo`` are the tasks to record, in order: ``missing`` have no log, ``unfinished`` have a
+    log that is unreadable, truncated, failed or incomplete, ``stale`` have a complete log of
+    another configuration (``reasons`` says which field differs, per log name). ``kept`` is the
+    number of complete, matching logs left untouched.
+    """
+
+    todo: tuple[Any, ...]
+    kept: int
+    missing: int
+    unfinished: int
+    stale: int
+    reasons: dict[str, str] = field(default_factory=dict, repr=False)
+
+    def summary(self) -> str:
+        parts = [f"{self.kept} complete logs kept"]
+        if self.stale:
+            parts.append(f"{self.stale} stale (configuration changed) to rerecord")
+        if self.unfinished:
+            parts.append(f"{self.unfinished} unfinished to rerecord")
+        return ", ".join(parts)
+
+
+def _same_number(a: Any, b: Any) -> bool:
+    return (isinstance(a, (int, float)) and not isinstance(a, bool)
+            and isinstance(b, (int, float)) and float(a) == float(b))
+
+
+def _same_vector(a: Any, b: Sequence[float]) -> bool:
+    return (isinstance(a, list) and len(a) == len(b)
+            and all(_same_number(x, y) for x, y in zip(a, b)))
+
+
+# --------------------------------------------------------------------------------------------
+# The campaign
+
+
+class Campaign:
+    """One recipe's missions: tasks, scenarios, designs, specs, logs.
+
+    Parameters
+    ----------
+    recipe : Recipe
+        A validated recipe (:func:`recorders.recipes.load_recipe`, ``parse_recipe``, or
+        :func:`recorders.recipes.apply_overrides` of one).
+    use_cache : bool
+        Read and write the on-disk scenario cache.
+    progress : bool
+        Say what is being built on stderr.
+    ensemble : optional
+        An ensemble in memory to use instead of the recipe's ``[dataset]``
+        (see :func:`recorders.scenarios.build_scenarios`).
+    scenarios : ScenarioSet, optional
+        An already built scenario set of this recipe.
+
+    Examples
+    --------
+    >>> c = Campaign(load_recipe("demo"))                      # doctest: +SKIP
+    >>> outcomes = c.run_tasks(c.tasks, "logs")                # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        recipe: Recipe,
+        *,
+        use_cache: bool = True,
+        progress: bool = False,
+        ensemble: Any = None,
+        scenarios: ScenarioSet | None = None,
+    ) -> None:
+        from . import recipes as _recipes
+
+        if not isinstance(recipe, _recipes.Recipe):
+            raise RecipeError(f"Campaign takes a Recipe, got {type(recipe).__name__}; load one "
+                              "with recorders.load_recipe")
+        self.recipe = recipe
+        self.tasks: tuple[MissionTask, ...] = tuple(_recipes.expand(recipe))
+        self.recipe_sha256 = recipe_sha256(recipe)
+        self._use_cache = bool(use_cache)
+        self._progress = bool(progress)
+        self._ensemble = ensemble
+        self._sset: ScenarioSet | None = scenarios
+        self._scenarios: dict[int, Scenario] = {}
+        self._designs: dict[tuple[str, float], ControllerDesign] = {}
+        self._attachments: dict[tuple[str, float], tuple[bytes, str]] = {}
+
+    # -- building ------------------------------------------------------------------------------
+    def scenario_set(self, instances: Sequence[int] | None = None) -> ScenarioSet:
+        """The recipe's scenario set, built on first use (truth of ``instances`` computed now)."""
+        if self._sset is None:
+            from .scenarios import build_scenarios
+
+            self._sset = build_scenarios(
+                self.recipe, instances=() if instances is None else tuple(instances),
+                progress=self._progress, use_cache=self._use_cache, ensemble=self._ensemble,
+            )
+        elif instances:
+            for k in instances:
+                self._sset.truth(k)
+        return self._sset
+
+    def scenario(self, instance: int) -> Scenario:
+        """The :class:`~recorders.mission.Scenario` of a held-out instance (made once)."""
+        sc = self._scenarios.get(int(instance))
+        if sc is None:
+            sc = self._scenarios[int(instance)] = self.scenario_set().scenario(int(instance))
+        return sc
+
+    def spec(self, task: MissionTask) -> MissionSpec:
+        """The task's :class:`~recorders.mission.MissionSpec`: Rφ = Rφ/mean(|G|)² · mean(|G|)²."""
+        r = self.recipe
+        return MissionSpec(
+            channel=task.channel,  # type: ignore[arg-type]
+            alpha=r.channel.alpha,
+            beta=r.channel.beta,
+            r_phi=self.scenario_set().r_phi(task.r_phi_scaled),
+            r_phi_scaled=float(task.r_phi_scaled),
+            r_q=r.noise.r_q,
+            q_q=r.noise.q_q,
+            seed=task.seed,
+            burst_length=r.channel.burst_length,
+        )
+
+    def design(self, controller: str, r_phi_scaled: float) -> ControllerDesign:
+        """The controller's design at this noise level (made once per campaign)."""
+        key = (str(controller), float(r_phi_scaled))
+        d = self._designs.get(key)
+        if d is None:
+            from .controllers import design_controller
+            from .vehicles import integrator_vehicle
+
+            r = self.recipe
+            sset = self.scenario_set()
+            d = self._designs[key] = design_controller(
+                controller,  # type: ignore[arg-type]
+                model=sset.model,
+                local_model=sset.local_model,
+                exact=sset.exact,
+                G=sset.G,
+                r_phi=sset.r_phi(r_phi_scaled),
+                r_q=r.noise.r_q,
+                q_q=r.noise.q_q,
+                alpha=list(r.channel.alpha),
+                beta=list(r.channel.beta),
+                vehicles=integrator_vehicle(q_q=r.noise.q_q, r_q=r.noise.r_q,
+                                            umax=r.vehicle_u_max),
+            )
+        return d
+
+    def attachment(self, task: MissionTask) -> tuple[bytes, str]:
+        """The task's encoded ``model.npz`` and its SHA-256 (one per design, shared)."""
+        key = (task.controller, float(task.r_phi_scaled))
+        cached = self._attachments.get(key)
+        if cached is None:
+            from pursuit_replay import schema
+
+            from .recorder import npz_bytes
+
+            arrays = mission_attachments(self.scenario(task.instance), self.design(*key),
+                                         self.spec(task))[schema.MODEL_ATTACHMENT]
+            blob = npz_bytes(schema.MODEL_ATTACHMENT, arrays)
+            cached = self._attachments[key] = (blob, hashlib.sha256(blob).hexdigest())
+        return cached
+
+    def extra_config(self, task: MissionTask) -> dict[str, Any]:
+        """The campaign's content keys of a task's configuration record."""
+        return {"recipe_sha256": self.recipe_sha256, "model_sha256": self.attachment(task)[1]}
+
+    @property
+    def n_clamped(self) -> int:
+        """Vehicle positions measured at the model grid's edge, over the missions flown."""
+        return sum(int(getattr(sc.measure, "n_clamped", 0)) for sc in self._scenarios.values())
+
+    # -- flying ------------------------------------------------------------------------------
+    def record(self, task: MissionTask, out_dir: str | os.PathLike[str]) -> tuple[Path, MissionResult]:
+        """Fly one task and record it to ``out_dir / task.filename``; the path and the result."""
+        path = _safe_target(check_out_dir(out_dir), task.filename)
+        blob, _ = self.attachment(task)
+        result = record_mission(
+            self.scenario(task.instance), self.design(task.controller, task.r_phi_scaled),
+            self.spec(task), path, attachment=blob, record_field=self.recipe.record_field,
+            extra_config=self.extra_config(task),
+        )
+        return path, result
+
+    def run_tasks(
+        self, tasks: Sequence[MissionTask], out_dir: str | os.PathLike[str]
+    ) -> list[TaskOutcome]:
+        """Record every task (a chunk sharing one design, typically); one outcome per task.
+
+        A mission that raises is reported ``failed`` and never stops the others; a failure of
+        the environment (disk full, a file-size limit) stops the chunk and propagates.
+        """
+        outcomes: list[TaskOutcome] = []
+        who = f"pid:{os.getpid()}"
+        for task in tasks:
+            t0, c0 = time.perf_counter(), time.process_time()
+            rms = None
+            try:
+                _, result = self.record(task, out_dir)
+            except Exception as exc:  # noqa: BLE001 - reported per task; its log says why
+                if is_environment_error(exc):
+                    raise
+                status, error = "failed", _failure_text(exc)
+            else:
+                status, error = "complete", None
+                rms = result.estimation_rms / self.scenario_set().identification_rms
+            outcomes.append(TaskOutcome(task.filename, status, error, time.perf_counter() - t0,
+                                        who, time.process_time() - c0, rms))
+        return outcomes
+
+    # -- resume ------------------------------------------------------------------------------
+    def _static_mismatch(self, task: MissionTask, cfg: dict[str, Any]) -> str | None:
+        """The first configuration field that differs from the task's, without designing."""
+        from pursuit_replay import __version__, schema
+
+        from .channels import probability_vector
+
+        r = self.recipe
+        n = r.n_sites
+        seeds = cfg.get("seeds")
+        checks: tuple[tuple[str, bool], ...] = (
+            ("schema_version", cfg.get("schema_version") == schema.SCHEMA_VERSION),
+            ("package_version", cfg.get("package_version") == __version__),
+            ("dataset", cfg.get("dataset") == task.dataset),
+            ("instance", cfg.get("instance") == task.instance
+             and not isinstance(cfg.get("instance"), bool)),
+            ("controller", cfg.get("controller") == task.controller),
+            ("channel", cfg.get("channel") == task.channel),
+            ("seeds", isinstance(seeds, dict) and seeds.get("mission") == task.seed),
+            ("r_phi_scaled", _same_number(cfg.get("r_phi_scaled"), task.r_phi_scaled)),
+            ("r_q", _same_number(cfg.get("r_q"), r.noise.r_q)),
+            ("q_q", _same_number(cfg.get("q_q"), r.noise.q_q)),
+            ("alpha", _same_vector(cfg.get("alpha"),
+                                   [float(v) for v in probability_vector("alpha", r.channel.alpha, n)])),
+            ("beta", _same_vector(cfg.get("beta"),
+                                  [float(v) for v in probability_vector("beta", r.channel.beta, n)])),
+            ("recipe_sha256", cfg.get("recipe_sha256") == self.recipe_sha256),
+        )
+        for name, ok in checks:
+            if not ok:
+                return name
+        return None
+
+    def plan(
+        self,
+        out_dir: str | os.PathLike[str],
+        tasks: Sequence[MissionTask] | None = None,
+        *,
+        progress: bool = False,
+    ) -> ResumePlan:
+        """Which ``tasks`` (default: all) need recording in ``out_dir``: resume by content.
+
+        A log is kept only if it is complete and its configuration equals the task's in every
+        field listed in the module docstring. Checking ``model_sha256`` needs the task's
+        design, so the scenario set is built and each design made once when some log passes
+        the other checks.
+        """
+        out = Path(out_dir)
+        tasks = list(self.tasks if tasks is None else tasks)
+        iterator: Any = tasks
+        if progress and len(tasks) > 200:
+            from tqdm import tqdm
+
+            iterator = tqdm(tasks, desc="checking logs", unit="log", file=sys.stderr, leave=False)
+        verdict: dict[int, str] = {}
+        reasons: dict[str, str] = {}
+        candidates: list[tuple[int, MissionTask, dict[str, Any]]] = []
+        for i, t in enumerate(iterator):
+            p = out / t.filename
+            if p.is_symlink() or not p.is_file():
+                verdict[i] = "missing"
+                continue
+            st = read_log_status(p)
+            if not st.complete:
+                verdict[i] = "unfinished"
+                continue
+            why = self._static_mismatch(t, st.config)
+            if why is not None:
+                verdict[i] = "stale"
+                reasons[t.filename] = why
+                continue
+            candidates.append((i, t, st.config))
+        for i, t, cfg in candidates:
+            if cfg.get("model_sha256") != self.attachment(t)[1]:
+                verdict[i] = "stale"
+                reasons[t.filename] = "model_sha256"
+            else:
+                verdict[i] = "kept"
+        todo = tuple(t for i, t in enumerate(tasks) if verdict[i] != "kept")
+        count = {v: sum(1 for x in verdict.values() if x == v)
+                 for v in ("kept", "missing", "unfinished", "stale")}
+        return ResumePlan(todo, count["kept"], count["missing"], count["unfinished"],
+                          count["stale"], reasons)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}".strip()
+
+
+def _failure_text(exc: BaseException) -> str:
+    """A failed task's error as one line plus the innermost frame, for the report."""
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+    return _one_line(exc) + where
+
+
+# --------------------------------------------------------------------------------------------
+# Guards: one writer per folder, bounded work
+
+
+@contextlib.contextmanager
+def lock_folder(out: str | os.PathLike[str], *, command: str = "pursuit-replay") -> Iterator[None]:
+    """Hold the exclusive lock of an output folder while logs are written into it.
+
+    An advisory ``flock`` on ``out/.pursuit-replay.lock`` (never followed through a symlink),
+    released when the block ends or the process dies, so a lock left by a dead process is never
+    in the way. Leftover ``.partial`` files of dead runs are removed once the lock is held.
+    Where ``fcntl`` does not exist (Windows) there is no lock.
+
+    Raises
+    ------
+    FolderLockedError
+        Another live process holds the lock; the message names it.
+    """
+    folder = check_out_dir(out)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    path = folder / LOCK_NAME
+    flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise PursuitError(f"{path}: is a symlink; refusing to use it as the lock") from None
+        raise
+    with os.fdopen(fd, "r+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise FolderLockedError(
+                f"{folder}: another pursuit-replay run ({holder}) is writing to this folder; "
+                "wait for it to end, or use another --out folder"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{command}, pid {os.getpid()}\n")
+        f.flush()
+        for stale in folder.rglob(f".*{PARTIAL_SUFFIX}"):
+            if stale.is_file() and not stale.is_symlink():
+                with contextlib.suppress(OSError):
+                    stale.unlink()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def check_mission_count(
+    n: int, *, max_missions: int | None = DEFAULT_MAX_MISSIONS, yes: bool = False,
+    interactive: bool | None = None, what: str = "the recipe",
+) -> None:
+    """Refuse (or ask for) a campaign of more than ``max_missions`` missions.
+
+    With ``yes`` or ``max_missions=None`` anything goes. Otherwise an interactive terminal is
+    asked to confirm; a non-interactive run is refused with the count and the way out.
+    """
+    if yes or max_missions is None or n <= max_missions:
+        return
+    if interactive is None:
+        interactive = sys.stdin.isatty() and sys.stderr.isatty()
+    text = (f"{what} expands to {n:,} missions (more than {max_missions:,}); "
+            "pass --yes to run them all, or use fewer noise levels, controllers or --instances")
+    if not interactive:
+        raise RecipeError(text)
+    print(f"pursuit-replay: {what} expands to {n:,} missions. Run them all? [y/N] ",
+          end="", file=sys.stderr, flush=True)
+    answer = sys.stdin.readline().strip().lower()
+    if answer not in ("y", "yes"):
+        raise RecipeError(text)
