@@ -18,7 +18,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from .errors import PursuitError
+from .errors import PursuitError, is_environment_error
 
 __all__ = ["main", "build_parser", "COMMANDS"]
 
@@ -83,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         msg = str(exc) if isinstance(exc, PursuitError) else _os_message(exc)
         print(f"pursuit-replay {args.command}: error: {msg}", file=sys.stderr)
-        return 2
+        return 1 if is_environment_error(exc) else 2
 
 
 def _os_message(exc: OSError) -> str:

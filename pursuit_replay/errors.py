@@ -8,6 +8,8 @@ command line can print it as one line and exit non-zero. The subclasses also der
 
 from __future__ import annotations
 
+import errno
+
 __all__ = [
     "PursuitError",
     "LogError",
@@ -16,6 +18,8 @@ __all__ = [
     "IdentificationError",
     "DesignError",
     "RecipeError",
+    "UnavailableError",
+    "is_environment_error",
 ]
 
 
@@ -45,3 +49,24 @@ class DesignError(PursuitError, ValueError):
 
 class RecipeError(PursuitError, ValueError):
     """A mission recipe or command-line override is invalid (unknown key, bad value, bad length)."""
+
+
+
+class UnavailableError(PursuitError):
+    """The environment cannot do what was asked: a service out of reach, a folder in use.
+    The command line exits 1 for it (2 is for bad input)."""
+
+
+#: errno values that say the machine cannot take the output (disk full, a file-size limit, a
+#: read-only file system): exit status 1, where bad input is 2
+_ENVIRONMENT_ERRNOS = frozenset(
+    e for e in (getattr(errno, n, None) for n in ("ENOSPC", "EFBIG", "EDQUOT", "EIO", "EROFS"))
+    if e is not None
+)
+
+
+def is_environment_error(exc: BaseException) -> bool:
+    """True for an OS error of the environment rather than of the input (see above)."""
+    if isinstance(exc, UnavailableError):
+        return True
+    return isinstance(exc, OSError) and exc.errno in _ENVIRONMENT_ERRNOS

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pursuit_replay.errors import PursuitError, RecipeError
+from pursuit_replay.errors import PursuitError, RecipeError, is_environment_error
 
 from .mission import MissionResult, MissionSpec, Scenario, mission_attachments, mission_config
 from .mission import run_mission as _run_mission
@@ -86,13 +86,6 @@ LOCK_NAME = ".pursuit-replay.lock"
 PARTIAL_SUFFIX = ".partial"
 #: recipes expanding to more missions than this need an explicit yes (``--yes``)
 DEFAULT_MAX_MISSIONS = 20_000
-
-#: errno values that mean "the environment", not "the input": disk full, file too large, ...
-_ENVIRONMENT_ERRNOS = frozenset(
-    e for e in (getattr(errno, n, None) for n in ("ENOSPC", "EFBIG", "EDQUOT", "EIO", "EROFS"))
-    if e is not None
-)
-
 
 class FolderLockedError(PursuitError):
     """Another process holds the output folder's lock."""
@@ -220,12 +213,6 @@ def _safe_target(out: Path, relative: str) -> Path:
 
 def _partial_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}{PARTIAL_SUFFIX}")
-
-
-def is_environment_error(exc: BaseException) -> bool:
-    """True for an OS error that says the machine cannot take the output (disk full, a file
-    size limit, a read-only file system): the run stops rather than failing every mission."""
-    return isinstance(exc, OSError) and exc.errno in _ENVIRONMENT_ERRNOS
 
 
 # --------------------------------------------------------------------------------------------
@@ -377,7 +364,7 @@ class Campaign:
             raise RecipeError(f"Campaign takes a Recipe, got {type(recipe).__name__}; load one "
                               "with recorders.load_recipe")
         self.recipe = recipe
-        self.tasks: tuple[MissionTask, ...] = tuple(_recipes.expand(recipe))
+        self._tasks: tuple[MissionTask, ...] | None = None
         self.recipe_sha256 = recipe_sha256(recipe)
         self._use_cache = bool(use_cache)
         self._progress = bool(progress)
@@ -386,6 +373,15 @@ class Campaign:
         self._scenarios: dict[int, Scenario] = {}
         self._designs: dict[tuple[str, float], ControllerDesign] = {}
         self._attachments: dict[tuple[str, float], tuple[bytes, str]] = {}
+
+    @property
+    def tasks(self) -> tuple[MissionTask, ...]:
+        """Every mission of the recipe (:func:`recorders.recipes.expand`), made on first use."""
+        if self._tasks is None:
+            from . import recipes as _recipes
+
+            self._tasks = tuple(_recipes.expand(self.recipe))
+        return self._tasks
 
     # -- building ------------------------------------------------------------------------------
     def scenario_set(self, instances: Sequence[int] | None = None) -> ScenarioSet:

@@ -102,6 +102,8 @@ __all__ = [
     "NoiseSpec",
     "Recipe",
     "MissionTask",
+    "noise_label",
+    "mission_count",
     "builtin_recipes",
     "load_recipe",
     "parse_recipe",
@@ -143,6 +145,9 @@ CONTROLLER_CHANNEL: dict[str, str] = {
     "exact": "PC",
     "mixed-loss": "lossy",
 }
+
+#: the most noise levels a log grid may ask for (each is a full set of missions)
+MAX_GRID_POINTS = 1_000_000
 
 _PAPER_R_PHI = {"min": 0.01, "max": 100.0, "n": 9, "include": (0.82,)}
 
@@ -311,11 +316,21 @@ class MissionTask:
 
     @property
     def filename(self) -> str:
-        """Stable relative path of the task's log."""
+        """Stable relative path of the task's log.
+
+        The noise level is written exactly (4 significant digits when they are exact, else
+        the 6 a recipe keeps, :func:`log_grid`), so two tasks never share a file.
+        """
         return (
-            f"{self.dataset}/{self.controller}/rphi-{self.r_phi_scaled:.4g}/"
+            f"{self.dataset}/{self.controller}/rphi-{noise_label(self.r_phi_scaled)}/"
             f"instance-{self.instance:03d}.mcap"
         )
+
+
+def noise_label(r_phi_scaled: float) -> str:
+    """Rφ/mean(|G|)² as written in a log's path: ``0.82``, ``0.82004``, ``0.0316228``."""
+    short = f"{r_phi_scaled:.4g}"
+    return short if float(short) == float(r_phi_scaled) else repr(float(r_phi_scaled))
 
 
 def _plain(obj: Any) -> Any:
@@ -614,6 +629,13 @@ def _r_phi(value: Any, faults: _Faults) -> tuple[float, ...]:
                 f"numbers, got {value!r}"
             )
             return ()
+        if n > MAX_GRID_POINTS:
+            faults.add(f"{where}: n = {n} noise levels is more than {MAX_GRID_POINTS:,}")
+            return ()
+        if not all(math.isfinite(v) for v in (lo, hi, *include)):
+            faults.add(f"{where}: min, max and include must be finite, got min={lo}, max={hi}, "
+                       f"include={include}")
+            return ()
         if not (0 < lo < hi) or n < 2:
             faults.add(f"{where}: a log grid needs 0 < min < max and n ≥ 2, got min={lo}, "
                        f"max={hi}, n={n}")
@@ -794,6 +816,10 @@ def parse_recipe(
     name = _get_str(data, "name", None, default_name, faults)
     if isinstance(name, str) and (any(c in name for c in "/\\") or name in (".", "..")):
         faults.add(f"top-level 'name' {name!r} names a folder of the logs: no slashes")
+        name = default_name
+    elif isinstance(name, str) and any(ord(c) < 32 or ord(c) == 127 for c in name):
+        faults.add(f"top-level 'name' {name!r} names a folder of the logs: no control "
+                   "characters (NUL, newline, ...)")
         name = default_name
     description = data.get("description", "")
     if not isinstance(description, str):
@@ -1083,6 +1109,12 @@ def mission_seed(
         key.append(zlib.crc32(f"{r_phi_scaled:.6g}".encode()))
     state = np.random.SeedSequence(int(seed), spawn_key=tuple(key)).generate_state(2, np.uint32)
     return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
+
+
+def mission_count(recipe: Recipe) -> int:
+    """``len(expand(recipe))``, without building the tasks."""
+    return (len(recipe.noise.r_phi_scaled) * len(recipe.controllers)
+            * len(recipe.split.simulation))
 
 
 def expand(recipe: Recipe) -> list[MissionTask]:

@@ -59,7 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pursuit_replay.errors import PursuitError, RecipeError
+from pursuit_replay.errors import PursuitError, RecipeError, UnavailableError
 
 from .campaign import (
     LOCK_NAME,
@@ -69,6 +69,7 @@ from .campaign import (
     ResumePlan,
     TaskOutcome,
     check_mission_count,
+    check_out_dir,
     lock_folder,
 )
 from .campaign import _failure_text, _one_line, _safe_target
@@ -83,6 +84,7 @@ __all__ = [
     "WorkerSetup",
     "SweepResult",
     "default_workers",
+    "check_scheduler_address",
     "plan_chunks",
     "LOCK_NAME",
     "run_chunks",
@@ -90,6 +92,37 @@ __all__ = [
     "run_sweep",
     "analyze_folder",
 ]
+
+#: seconds to wait for a Dask scheduler to answer before reporting it out of reach
+SCHEDULER_CONNECT_TIMEOUT_S = 5
+
+#: the address forms a Dask scheduler answers on
+_SCHEDULER_SCHEMES = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
+
+
+def check_scheduler_address(address: str) -> str:
+    """A Dask scheduler address, ``tcp://host:port`` (or ``host:port``), checked for form.
+
+    Raises
+    ------
+    RecipeError
+        Not of that form (one line naming it).
+    """
+    import re
+
+    text = str(address).strip()
+    m = re.fullmatch(r"(?:(?P<scheme>[a-z]+)://)?(?P<host>\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.-]+)"
+                     r"(?::(?P<port>[0-9]{1,5}))?", text)
+    ok = m is not None and (m["scheme"] in (None, *_SCHEDULER_SCHEMES))
+    if ok and m["scheme"] != "inproc":
+        ok = m["port"] is not None and 0 < int(m["port"]) < 65536
+    if not ok:
+        raise RecipeError(
+            f"--scheduler {address!r}: not a Dask scheduler address; give tcp://HOST:PORT "
+            "(as printed by `dask scheduler`)"
+        )
+    return text
+
 
 #: upper bound on missions per chunk. A chunk is one design key whenever the sweep has enough
 #: keys to keep the workers balanced (the paper's 100 instances fit), because a design (up to
@@ -633,13 +666,15 @@ def _run_dask(
             f"--scheduler {scheduler} needs Dask distributed: pip install 'pursuit_replay[dask]'"
         ) from exc
     try:
-        # connect timeout: Dask's own setting, distributed.comm.timeouts.connect (30 s)
-        client = distributed.Client(scheduler, set_as_default=False)
+        client = distributed.Client(scheduler, set_as_default=False,
+                                    timeout=f"{SCHEDULER_CONNECT_TIMEOUT_S}s")
     except (OSError, TimeoutError) as exc:
-        raise RecipeError(
-            f"cannot reach the Dask scheduler at {scheduler}: {exc}; start one with "
+        why = _one_line(exc)
+        raise UnavailableError(
+            f"cannot reach the Dask scheduler at {scheduler} within "
+            f"{SCHEDULER_CONNECT_TIMEOUT_S} s ({why}); start one with "
             "`dask scheduler` and `dask worker ADDRESS`, or drop --scheduler"
-        ) from exc
+        ) from None
     results: list[TaskOutcome] = []
     try:
         futures = {
@@ -770,10 +805,11 @@ def run_sweep(
     )
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
         raise RecipeError(f"workers must be a positive integer, got {workers!r}")
+    if scheduler is not None:
+        scheduler = check_scheduler_address(scheduler)
     n_workers = 0 if scheduler is not None else (default_workers() if workers is None else int(workers))
-    out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    check_mission_count(len(_recipes.expand(recipe)), max_missions=max_missions, yes=yes,
+    out = check_out_dir(out_dir).resolve()
+    check_mission_count(_recipes.mission_count(recipe), max_missions=max_missions, yes=yes,
                         interactive=False if not progress else None, what=recipe.origin)
     if scheduler is None:
         worker_context()  # the forkserver imports in the background while we prepare

@@ -126,11 +126,13 @@ def run(args: argparse.Namespace) -> int:
         args.recipe, instances=args.instances, controllers=args.controllers, r_phi=args.r_phi,
         seed=args.seed,
     )
+    from recorders.recipes import mission_count
+
     out = check_out_dir(args.out)
+    check_mission_count(mission_count(recipe), max_missions=args.max_missions, yes=args.yes,
+                        what=f"{recipe.origin}")
     campaign = Campaign(recipe, use_cache=not args.no_cache, progress=True)
     tasks = campaign.tasks
-    check_mission_count(len(tasks), max_missions=args.max_missions, yes=args.yes,
-                        what=f"{recipe.origin}")
     with lock_folder(out, command="record"):
         plan = campaign.plan(out) if args.resume else None
         todo = plan.todo if plan is not None else tasks

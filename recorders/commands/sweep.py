@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-analyze", action="store_true",
                         help="record only; do not analyze the folder at the end")
+    from recorders.commands.record import add_size_arguments
+
+    add_size_arguments(parser)
 
 
 def _recipe_id(source: str, recipe) -> str:  # noqa: ANN001 - a recorders.recipes.Recipe
@@ -79,9 +82,14 @@ def run(args: argparse.Namespace) -> int:
 
     from pursuit_replay.errors import RecipeError
     from recorders import recipes as _recipes
-    from recorders.sweep import analyze_folder, run_sweep
+    from recorders.campaign import check_mission_count, check_out_dir
+    from recorders.sweep import analyze_folder, check_scheduler_address, run_sweep
 
     # validate everything before anything runs
+    if args.scheduler is not None:
+        check_scheduler_address(args.scheduler)
+    if args.out:
+        check_out_dir(args.out)
     loaded = [_recipes.load_recipe(src) for src in args.recipes]
     controllers = (
         _recipes.parse_name_list(args.controllers, option="--controllers")
@@ -93,9 +101,13 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.workers is not None and args.workers < 1:
         raise RecipeError(f"--workers must be a positive integer, got {args.workers}")
+    n_missions = 0
     for recipe in loaded:
-        _recipes.apply_overrides(recipe, instances=args.instances, controllers=controllers,
-                                 r_phi=r_phi, seed=args.seed)
+        n_missions += _recipes.mission_count(_recipes.apply_overrides(
+            recipe, instances=args.instances, controllers=controllers, r_phi=r_phi,
+            seed=args.seed))
+    check_mission_count(n_missions, max_missions=args.max_missions, yes=args.yes,
+                        what=" + ".join(args.recipes))
     out = Path(args.out) if args.out else Path(default_out(args.recipes, loaded))
     progress = not args.no_progress
 
@@ -104,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
         result = run_sweep(
             recipe, out_dir=out, workers=args.workers, scheduler=args.scheduler,
             progress=progress, instances=args.instances, controllers=controllers, r_phi=r_phi,
-            seed=args.seed, analyze=False,
+            seed=args.seed, analyze=False, max_missions=None,
         )
         print(result.summary(), file=sys.stderr)
         results.append(result)
