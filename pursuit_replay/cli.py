@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 from .errors import PursuitError, is_environment_error
 
-__all__ = ["main", "build_parser", "COMMANDS"]
+__all__ = ["main", "build_parser", "COMMANDS", "CommandImportError"]
 
 #: name -> module implementing it
 COMMANDS: dict[str, str] = {
@@ -34,6 +34,10 @@ COMMANDS: dict[str, str] = {
     "export": "pursuit_replay.commands.export",
     "bench": "recorders.commands.bench",
 }
+
+
+class CommandImportError(RuntimeError):
+    """A command's module cannot be imported (a broken or partial installation)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,10 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     for name, modname in COMMANDS.items():
         try:
             mod = importlib.import_module(modname)
-        except ModuleNotFoundError as exc:  # a command not built yet stays out of the menu
-            if exc.name and modname.startswith(exc.name):
-                continue
-            raise
+        except ImportError as exc:  # a broken installation: say which command, never drop it
+            raise CommandImportError(
+                f"the '{name}' command cannot be loaded: {modname}: {type(exc).__name__}: {exc}"
+            ) from exc
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -67,7 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except CommandImportError as exc:
+        if os.environ.get("PURSUIT_REPLAY_DEBUG") == "1":
+            raise
+        print(f"pursuit-replay: error: {exc}", file=sys.stderr)
+        return 1
     args = parser.parse_args(argv)
     if getattr(args, "_run", None) is None:
         parser.print_help()

@@ -220,7 +220,7 @@ class MissionRecorder:
 
     #: The MCAP writer class: :class:`recorders.mcap_writer.Writer`, which writes the bytes of
     #: ``mcap.writer.Writer`` faster. A subclass may set mcap's (given an ``add_messages`` loop)
-    #: to compare the two, as tests/test_mcap_writer.py and ``recorders.bench_log`` do.
+    #: to compare the two, as tests/test_mcap_writer.py and ``benchmarks/bench_log.py`` do.
     _writer_class: type[Any] = Writer
 
     def __init__(

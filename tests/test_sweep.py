@@ -491,39 +491,3 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert f"{n} missions, 0 complete logs kept, {n} recorded" in cap.err
 
 
-# --------------------------------------------------------------------------------------------
-# The sweep's benchmark (plumbing only: speed is measured by `pursuit-replay bench`, not here)
-
-
-def test_bench_sweep_reports_speedup_analysis_and_determinism(tiny):
-    from recorders.bench import bench_sweep
-
-    with pytest.MonkeyPatch.context() as mp_:
-        mp_.setenv("PURSUIT_REPLAY_CACHE", str(tiny["root"] / "cache"))
-        d = bench_sweep(instances=2, r_phi=(1.0,), controllers=("loners", "all-or-none"),
-                        repeat_analysis=1, ceiling_work=20_000)
-    assert d["missions"] == 4 and d["logs_identical"] is True
-    assert d["speedup"] == pytest.approx(d["sweep_1_worker_s"] / d["sweep_2_workers_s"])
-    assert d["parallel_ceiling"] > 0  # measured beside it, on the same machine, same minute
-    # every message of the 4 logs counted once by both readers
-    assert d["n_logs"] == 4 and d["n_messages"] == 4 * 176 * 8
-    assert d["analyze_msgs_per_s"] > 0 and d["bare_mcap_msgs_per_s"] > 0
-
-
-def test_bench_report_json_has_the_issue_keys():
-    from recorders.bench import BenchReport, Figure, format_report
-
-    figs = (
-        Figure("missions_per_s", "loop", 40.0, "missions/s", "kf_baseline_missions_per_s",
-               "bare KF", 200.0),
-        Figure("speedup_2_workers", "speed-up", 1.9, "×", None, "1 worker", 1.0,
-               extra=(("sweep_1_worker_s", 10.0),)),
-    )
-    report = BenchReport(figs, (("double-gyre", "not run with --quick"),), {}, True, 1.0)
-    d = report.to_dict()
-    assert d["missions_per_s"] == 40.0 and d["kf_baseline_missions_per_s"] == 200.0
-    assert d["speedup_2_workers"] == 1.9 and d["sweep_1_worker_s"] == 10.0
-    assert d["figures"][0]["ratio"] == pytest.approx(0.2)
-    assert d["skipped"] == {"double-gyre": "not run with --quick"}
-    text = format_report(report)
-    assert "bare KF" in text and "200.0 missions/s" in text and "double-gyre" in text

@@ -1,4 +1,4 @@
-"""Benchmark of stochastic subspace identification (paper §4.2, issue 4 "Speed").
+"""Benchmark of stochastic subspace identification (paper §4.2).
 
 Target: identification of 8 sites × 176 steps × 25 realizations at order 16 in ≤ 20 ms. The
 figure is printed beside
@@ -11,7 +11,7 @@ figure is printed beside
 with the slowest pole (spectral radius) each method finds against the true chained mass's
 e^(−bg/2) ≈ 0.995. Data: :func:`recorders.ensembles.chained_mass.chained_mass` (Table 2).
 
-Run: ``python -m recorders.bench_ident [--json] [--quick]``. Timings on a busy machine are
+Run: ``python benchmarks/bench_ident.py [--json] [--quick]``. Timings on a busy machine are
 noisy (the BLAS threads of a 2-core machine compete with other processes): run it alone.
 """
 
@@ -23,6 +23,7 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -48,8 +49,12 @@ def _single_thread_child(quick: bool, seed: int) -> dict[str, Any] | None:
     from threads, and on a busy 2-core machine threaded BLAS calls spin against other work)."""
     import subprocess
 
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "recorders.bench_ident", "--json", "--inner", "--seed", str(seed)]
+    root = str(Path(__file__).resolve().parent.parent)  # the checkout: benchmarks/ beside it
+    path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               PYTHONPATH=path)
+    cmd = [sys.executable, "-m", "benchmarks.bench_ident", "--json", "--inner", "--seed",
+           str(seed)]
     if quick:
         cmd.append("--quick")
     try:
@@ -162,7 +167,7 @@ def _format(d: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m recorders.bench_ident", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python benchmarks/bench_ident.py", description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--seed", type=int, default=0, help="seed of the chained-mass ensemble")
@@ -171,6 +176,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     d = bench(quick=args.quick, seed=args.seed, inner=args.inner)
     print(json.dumps(d) if args.json else _format(d))
     return 0
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """Identification time beside one QR of the same stacked block-Hankel data."""
+    d = bench(quick=quick)
+    return {"figures": [{
+        "key": "identification_ms",
+        "label": f"identification (order {d['order']}, {d['sites']} × {d['steps']} × "
+                 f"{d['members']})",
+        "value": d["identification_ms"], "unit": "ms",
+        "baseline_label": f"one QR of the stacked {d['hankel_cols']} × {d['hankel_rows']} "
+                          "Hankel data",
+        "baseline": d["qr_ms"], "ratio": d["identification_ms"] / d["qr_ms"],
+        "higher_is_better": False, "target": f"≤ {d['target_ms']:.0f} ms",
+        "note": f"slowest pole: true {d['slowest_pole_true']}, identified "
+                f"{d['slowest_pole_ours']}",
+    }], **d}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,4 +1,4 @@
-"""Benchmark of the double-gyre ensemble (paper §5.2): ``python -m recorders.ensembles.bench``.
+"""Benchmark of the double-gyre ensemble (paper §5.2): ``python benchmarks/bench_double_gyre.py``.
 
 Times the default ensemble (25 members × 176 output steps on the 64 × 128 grid) with the spin-up
 taken from the cache (its own cost is reported separately: computed now if it was not cached),
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .double_gyre import GyreParameters, PoissonSolver, _Block, double_gyre, spin_up
+from recorders.ensembles.double_gyre import GyreParameters, PoissonSolver, _Block, double_gyre, spin_up
 
 __all__ = ["run_bench", "main"]
 
@@ -104,7 +104,7 @@ def run_bench(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m recorders.ensembles.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python benchmarks/bench_double_gyre.py", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--members", type=int, default=25)
     ap.add_argument("--steps", type=int, default=176)
@@ -121,6 +121,30 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in res.items():
         print(f"  {k:28s} {v}")
     return 0
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """The double-gyre ensemble's build time beside one bare Poisson solve (in the note).
+
+    ``quick`` builds 5 members instead of 25 (the paper's size takes about two minutes).
+    """
+    d = run_bench(members=5 if quick else 25, progress=False)
+    ratio = d.get("in_run_step_over_poisson", d.get("step_over_poisson"))
+    note = "; ".join([
+        f"{d.get('ms_per_step_per_member')} ms per model step per member"
+        + (f" = {ratio}× one bare Poisson solve" if ratio is not None else ""),
+        f"one Poisson solve {d.get('poisson_solve_per_member_ms')} ms per member (the baseline)",
+        f"spin-up {'from the cache' if d.get('spinup_from_cache') else 'computed'}"
+        f" ({d.get('spinup_wall_s')} s)",
+    ])
+    return {"figures": [{
+        "key": "double_gyre_s",
+        "label": f"double-gyre ensemble ({d.get('members')} members × {d.get('output_steps')} "
+                 f"outputs, {d.get('dtype')})",
+        "value": d["ensemble_total_s"], "unit": "s", "baseline_label": None, "baseline": None,
+        "ratio": None, "higher_is_better": False,
+        "target": f"≤ {float(d.get('target_s', 120)):.0f} s", "note": note,
+    }], **d}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,6 +1,6 @@
 """Benchmark of the log contract: recording and replay throughput beside bare-mcap baselines.
 
-Issue 2 ("Speed"): recording must not dominate a mission, and reading a log into xarray should run
+Recording must not dominate a mission, and reading a log into xarray should run
 at ≥ 80 % of the speed of a bare ``mcap`` sequential read-and-decode of the same file. This
 script measures, in one run and on the same mission-shaped stream (N = 8 sites, T = 176 steps,
 the 8 per-step topics, 9 with ``--field``, several missions):
@@ -30,7 +30,7 @@ the best single mission over ``repeats`` rounds in which the measurements take t
 mission, so that load from other processes on a shared machine hits them alike; every write goes
 to a new file (overwriting a just-written log stalls ``open`` on ext4, see
 :func:`_best_interleaved`). Run
-``python -m recorders.bench_log [--json] [--missions M] [--repeats R] [--field]``.
+``python benchmarks/bench_log.py [--json] [--missions M] [--repeats R] [--field]``.
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def _mcap_recorder_class() -> type:
     ``add_messages`` loop that :meth:`recorders.mcap_writer.Writer.add_messages` equals."""
     from mcap.writer import Writer
 
-    from .recorder import MissionRecorder
+    from recorders.recorder import MissionRecorder
 
     class McapWriterWithBatch(Writer):
         def add_messages(self, log_time, publish_time, sequence, messages):  # noqa: ANN001
@@ -183,8 +183,8 @@ def bench_log(
 
     from pursuit_replay.replay import open_log
 
-    from .mcap_writer import Writer as FastWriter
-    from .recorder import DEFAULT_CHUNK_SIZE, MissionRecorder
+    from recorders.mcap_writer import Writer as FastWriter
+    from recorders.recorder import DEFAULT_CHUNK_SIZE, MissionRecorder
 
     McapMissionRecorder = _mcap_recorder_class()
     rng = np.random.default_rng(seed)
@@ -357,7 +357,7 @@ def bench_log(
 _KILL_CHILD = """
 import sys, time
 import numpy as np
-from recorders.bench_log import mission_stream, _config
+from benchmarks.bench_log import mission_stream, _config
 from recorders.recorder import MissionRecorder
 path, chunk_size, flush_every = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 stream = mission_stream(np.random.default_rng(0), with_field=(10, 16))
@@ -494,7 +494,7 @@ def format_bench(result: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m recorders.bench_log", description=__doc__.split("\n\n")[0]
+        prog="python benchmarks/bench_log.py", description=__doc__.split("\n\n")[0]
     )
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--missions", type=int, default=10, help="missions per measurement")
@@ -509,6 +509,26 @@ def main(argv: list[str] | None = None) -> int:
                        sigkill_trials=args.sigkill_trials, field=args.field)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
     return 0
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """Recording and replay throughput beside bare-mcap writes and reads of the same stream."""
+    d = bench_log(missions=4 if quick else 10, repeats=2 if quick else 3)
+    r = d["msgs_per_s"]
+    figures = [
+        {"key": "record_msgs_per_s", "label": "recording (MissionRecorder)", "value": r["record"],
+         "unit": "msgs/s", "baseline_label": "json.dumps + mcap add_message",
+         "baseline": r["bare_write"], "ratio": r["record"] / r["bare_write"],
+         "higher_is_better": True, "target": "",
+         "note": f"{d['record_us_per_step']:.0f} µs per step of {d['topics']} topics; "
+                 f"add_message alone {r['add_message_floor']:,.0f} msgs/s"},
+        {"key": "replay_msgs_per_s", "label": "replay into xarray (open_log)", "value": r["read"],
+         "unit": "msgs/s", "baseline_label": "mcap read + json.loads",
+         "baseline": max(r["bare_read"], r["bare_read_seeking"]),
+         "ratio": r["read"] / max(r["bare_read"], r["bare_read_seeking"]),
+         "higher_is_better": True, "target": "≥ 0.8 × bare", "note": ""},
+    ]
+    return {"figures": figures, **d}
 
 
 if __name__ == "__main__":  # pragma: no cover

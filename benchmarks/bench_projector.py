@@ -8,7 +8,7 @@ same search window, so the figure can be read as "windows × contour calls".
 By default the ensemble is a synthetic meandering front (analytic, seeded); ``source=
 "double_gyre"`` uses :func:`recorders.ensembles.double_gyre` when it is available.
 
-Run: ``python -m recorders.bench_projector``.
+Run: ``python benchmarks/bench_projector.py``.
 """
 
 from __future__ import annotations
@@ -182,6 +182,27 @@ def bench_projection(
         f"   members excluded: {100 * out['excluded_fraction']:.1f}%"
     )
     return out
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """References + Algorithm 1 beside one contourpy call × the windows it needs."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        d = bench_projection(steps=44 if quick else 176)
+    total = float(d["reference_s"]) + float(d["project_s"])
+    floor = float(d["contour_call_us"]) * float(d["windows"]) * 1e-6
+    return {"figures": [{
+        "key": "projection_s",
+        "label": f"projection: references + Algorithm 1 ({d['members']}×{d['steps']}×"
+                 f"{d['sites']}, grid {d['grid']})",
+        "value": total, "unit": "s", "baseline_label": "one contourpy call × windows",
+        "baseline": floor, "ratio": total / floor if floor else None, "higher_is_better": False,
+        "target": "" if quick else "≤ 30 s at 25 × 176 × 8",
+        "note": f"references {d['reference_s']:.2f} s, project {d['project_s']:.2f} s; "
+                f"{d['source']} ensemble",
+    }], **d}
 
 
 if __name__ == "__main__":  # pragma: no cover
