@@ -225,8 +225,10 @@ def _file_identity(path: str) -> dict[str, Any]:
 
 def _ensemble_digest(ens: Any) -> str:
     """SHA-256 of an in-memory ensemble's φ, coordinates and attributes."""
+    from .ensembles.chained_mass import ChainedMass
+
     h = hashlib.sha256()
-    if _is_chained_mass(ens):
+    if isinstance(ens, ChainedMass):
         h.update(np.ascontiguousarray(np.asarray(ens.p_tilde, float)).tobytes())
         h.update(np.ascontiguousarray(np.asarray(ens.A_d, float)).tobytes())
         return h.hexdigest()
@@ -367,6 +369,8 @@ class ScenarioSet:
     key: str
     use_cache: bool = True
     source: Any = field(default=None, repr=False, compare=False)
+    #: the projection the source supplies itself (None: computed by the projector)
+    given_projection: Any = field(default=None, repr=False, compare=False)
     _truth: dict[int, tuple[np.ndarray, np.ndarray]] = field(
         default_factory=dict, repr=False, compare=False
     )
@@ -467,8 +471,10 @@ def _say(progress: bool, text: str) -> None:
         print(f"pursuit-replay: {text}", file=sys.stderr, flush=True)
 
 
-def _load_source(recipe: Recipe, ensemble: Any = None) -> Any:
-    """The ensemble (an xarray.Dataset) or the ChainedMass of the recipe."""
+def _load_source(recipe: Recipe, ensemble: Any = None) -> tuple[Any, Any]:
+    """The recipe's source (an xarray.Dataset ensemble or a ChainedMass) and the projection it
+    supplies itself (:func:`recorders.ensembles.given_projection`; None: it needs the
+    projector)."""
     from . import ensembles
 
     spec = recipe.dataset
@@ -488,8 +494,9 @@ def _load_source(recipe: Recipe, ensemble: Any = None) -> Any:
         if spec.depth is not None:
             kwargs[_depth_keyword(ensembles.load_ensemble)] = spec.depth
         src = ensembles.load_ensemble(spec.source, **kwargs)
-    if _is_chained_mass(src):
-        n_members = int(np.shape(src.p_tilde)[0])
+    given = ensembles.given_projection(src)
+    if given is not None:
+        n_members = int(given.p_tilde.shape[0])
     else:
         src = ensembles.validate_ensemble(src)
         n_members = int(src.sizes["member"])
@@ -500,7 +507,7 @@ def _load_source(recipe: Recipe, ensemble: Any = None) -> Any:
             f"{recipe.origin}: [split] uses member position {need - 1} but the ensemble "
             f"{spec.source!r} has only {n_members} members; use fewer instances"
         )
-    return src
+    return src, given
 
 
 def _check_options(recipe: Recipe, options: dict[str, Any]) -> None:
@@ -549,10 +556,6 @@ def _thaw(v: Any) -> Any:
     return v
 
 
-def _is_chained_mass(src: Any) -> bool:
-    return hasattr(src, "p_tilde") and hasattr(src, "A_d")
-
-
 def _attr(obj: Any, name: str, default: Any) -> Any:
     attrs = getattr(obj, "attrs", None)
     if isinstance(attrs, dict) and name in attrs:
@@ -560,22 +563,17 @@ def _attr(obj: Any, name: str, default: Any) -> Any:
     return getattr(obj, name, default)
 
 
-def _chained_mass_core(recipe: Recipe, cm: Any) -> dict[str, Any]:
-    """References and identification data of the chained mass (ideal projector, §5.1)."""
-    p = np.asarray(cm.p_tilde, float)  # (member, time, site)
-    T, N = p.shape[1], p.shape[2]
-    site_x = np.asarray(cm.site_x, float)
-    G = np.asarray(cm.G, float)
-    p_bar = np.zeros((T, N, 2))
-    p_bar[:, :, 0] = site_x[None, :]
-    g_n = np.zeros((T, N, 2))
-    g_n[:, :, 1] = 1.0
+def _given_core(recipe: Recipe, src: Any, given: Any) -> dict[str, Any]:
+    """References and identification data of a source that supplies its projection (the
+    chained mass's ideal projector, §5.1): nothing left out."""
+    p = np.asarray(given.p_tilde, float)  # (member, time, site)
+    refs = given.references
     return dict(
-        p_bar=p_bar,
-        g_n=g_n,
-        G=np.broadcast_to(G, (T, N)).copy(),
-        level=float(_attr(cm, "level", 0.0)),
-        dt_s=float(_attr(cm, "dt", 1.0)),
+        p_bar=np.asarray(refs.p_bar, float),
+        g_n=np.asarray(refs.g_n, float),
+        G=np.asarray(refs.G, float),
+        level=float(refs.level),
+        dt_s=float(_attr(src, "dt", 1.0)),
         ident_p_tilde=p[np.asarray(recipe.split.identification)],
         ident_members=np.asarray(recipe.split.identification, np.int64),
         excluded=np.zeros(0, np.int64),
@@ -726,10 +724,9 @@ def build_scenarios(
         )
     if ensemble is None:
         _say(progress, f"building the {recipe.dataset.source} ensemble")
-    src = _load_source(recipe, ensemble)
+    src, given = _load_source(recipe, ensemble)
     key = scenario_key(recipe, ensemble=ensemble)
     core_path = cache_dir() / f"{recipe.name}-{key}.npz"
-    cm = _is_chained_mass(src)
 
     cached = _load_npz(core_path) if use_cache else None
     if cached is not None and str(cached.get("key", "")) != key:
@@ -740,8 +737,8 @@ def build_scenarios(
         local = StochasticModel.from_arrays(cached, prefix="local_")
         core = {k: cached[k] for k in cached}
     else:
-        if cm:
-            core = _chained_mass_core(recipe, src)
+        if given is not None:
+            core = _given_core(recipe, src, given)
         else:
             core = _field_core(recipe, src, progress)
         _say(progress, f"identifying the order-{recipe.identification.order} coupled model and "
@@ -760,12 +757,13 @@ def build_scenarios(
             arrays["key"] = np.asarray(key)
             _save_npz(core_path, arrays)
 
+    from .ensembles.chained_mass import ChainedMass
+
     exact = None
-    if cm:
-        A = np.asarray(src.A_d, float)
-        C = np.asarray(src.C_d, float)
-        Q = np.asarray(src.Q_d, float)
-        exact = (A, C, Q)
+    if given is not None:
+        if isinstance(src, ChainedMass):  # the true system, for the "exact" controller
+            exact = (np.asarray(src.A_d, float), np.asarray(src.C_d, float),
+                     np.asarray(src.Q_d, float))
         length_units = str(_attr(src, "length_units", "m"))
         scalar_name = str(_attr(src, "scalar_name", "phi"))
         scalar_units = str(_attr(src, "scalar_units", "1"))
@@ -794,10 +792,11 @@ def build_scenarios(
         key=key,
         use_cache=use_cache,
         source=src,
+        given_projection=given,
     )
     if core.get("references") is not None:
         sset._memo["references"] = core["references"]
-    if cm:
+    if given is not None:
         for k in todo:
             sset.truth(k)
     elif todo:
@@ -815,8 +814,8 @@ def build_scenarios(
 def _truth(sset: ScenarioSet, k: int) -> tuple[np.ndarray, np.ndarray]:
     """p̃_k and the FP positions of held-out instance k (cached on disk for field datasets)."""
     src = sset.source
-    if _is_chained_mass(src):
-        p = np.asarray(src.p_tilde, float)[k]
+    if sset.given_projection is not None:
+        p = np.asarray(sset.given_projection.p_tilde[k], float)
         pos = sset.p_bar + sset.g_n * p[:, :, None]
         return p, pos
     path = cache_dir() / f"{sset.recipe.name}-{sset.key}-truth-{k:04d}.npz"
@@ -852,7 +851,7 @@ def _instance_field(
     sset: ScenarioSet, k: int, p_tilde: np.ndarray
 ) -> tuple[Callable[[int, np.ndarray], np.ndarray], Callable[[int], Any] | None]:
     src = sset.source
-    if _is_chained_mass(src):
+    if sset.given_projection is not None:
         measure = ChainedMassField(sset.level, sset.G, sset.p_bar, sset.g_n, p_tilde)
         snapshot = None
         if sset.recipe.record_field:

@@ -106,42 +106,20 @@ def _load(args: argparse.Namespace) -> Any:
     return ds
 
 
-def _is_chained_mass(obj: Any) -> bool:
-    return hasattr(obj, "p_tilde") and hasattr(obj, "A_d")
-
-
-def _chained_mass_projection(cm: Any, n_sites: int) -> tuple[Any, Any, Any, Any]:
-    """The ideal projector of the chained mass: p̄_j = (site_x_j, 0), ḡn = (0, 1), p̃ = positions."""
-    import numpy as np
-
+def _given_projection(source: Any, n_sites: int) -> tuple[Any, Any, Any, Any] | None:
+    """The projection a source supplies itself (the chained mass's ideal projector), or None."""
     from pursuit_replay.errors import ProjectionError
-    from recorders import projector as proj
+    from recorders.ensembles import given_projection
 
-    p = cm.p_tilde.transpose("member", "time", "site")
-    M, T, N = p.shape
-    if n_sites != N:
+    projection = given_projection(source)
+    if projection is None:
+        return None
+    n = int(projection.p_tilde.shape[2])
+    if n_sites != n:
         raise ProjectionError(
-            f"--sites {n_sites}: the chained mass has {N} masses (sites); omit --sites or use {N}"
+            f"--sites {n_sites}: the chained mass has {n} masses (sites); omit --sites or use {n}"
         )
-    site_x = np.asarray(cm.site_x, dtype=float)
-    p_bar = np.zeros((T, N, 2))
-    p_bar[:, :, 0] = site_x
-    g_n = np.zeros((T, N, 2))
-    g_n[:, :, 1] = 1.0
-    G = np.broadcast_to(np.asarray(cm.G, dtype=float), (T, N)).copy()
-    field = cm.field()
-    refs = proj.References(
-        p_bar=p_bar, g_n=g_n, G=G, level=float(cm.level),
-        time=np.asarray(field["time"].values, dtype=float), method="given",
-        length_units=str(field.attrs.get("length_units", "")),
-    )
-    values = np.asarray(p.values, dtype=float)
-    positions = p_bar[None] + values[..., None] * g_n[None]
-    projection = proj.Projection(
-        references=refs, p_tilde=values, positions=positions,
-        members=np.asarray(p["member"].values), excluded=np.zeros(M, dtype=bool),
-    )
-    return field, refs, projection, p
+    return source.field(), projection.references, projection, projection.p_tilde
 
 
 def _project(ds: Any, n_sites: int) -> tuple[Any, Any, Any, Any]:
@@ -200,10 +178,8 @@ def run(args: argparse.Namespace) -> int:
             f"{args.sites} sites: at most min(future-1, past)·sites = {nmax}"
         )
     obj = _load(args)
-    if _is_chained_mass(obj):
-        field, refs, projection, data = _chained_mass_projection(obj, args.sites)
-    else:
-        field, refs, projection, data = _project(obj, args.sites)
+    given = _given_projection(obj, args.sites)
+    field, refs, projection, data = given if given is not None else _project(obj, args.sites)
     report = proj.constraint_report(field, projection)
     print(proj.format_report(report))
     print()

@@ -39,6 +39,7 @@ __all__ = [
     "build",
     "chained_mass",
     "double_gyre",
+    "given_projection",
     "kuroshio_front",
     "load_ensemble",
     "make_ensemble",
@@ -112,3 +113,16 @@ def build(
         seed,
         **options,
     )
+
+
+def given_projection(source: Any) -> Any:
+    """The projection a source supplies itself, or ``None`` when it needs the projector.
+
+    Every dataset yields its frontal points this way: the chained mass (§5.1) has an ideal
+    projector and gives its :class:`~recorders.projector.Projection` through
+    :meth:`ChainedMass.given_projection`; a field ensemble (an ``xarray.Dataset``, §5.2–5.3)
+    supplies none, and :func:`recorders.projector.project` computes it (Algorithm 1).
+    """
+    if isinstance(source, ChainedMass):
+        return source.given_projection()
+    return None

@@ -207,6 +207,40 @@ class ChainedMass:
             "synthetic": 1,
         }
 
+    def given_projection(self) -> Any:
+        """The chained mass's own (ideal) projection of every member (§5.1).
+
+        The field rendition is the linear ramp across each site's line, so the projector is
+        ideal: ``p̄_j = (site_x[j], 0)``, ``ḡn = (0, 1)``, ``G_j`` the ramp's slope and
+        ``p̃ = positions`` of the masses. A field ensemble has no such method; its projection
+        is computed by :func:`recorders.projector.project` (see
+        :func:`recorders.ensembles.given_projection`).
+
+        Returns
+        -------
+        recorders.projector.Projection
+            ``references.method == "given"``; no member excluded.
+        """
+        from recorders import projector as proj
+
+        p = self.p_tilde.transpose("member", "time", "site")
+        m, t, n = p.shape
+        p_bar = np.zeros((t, n, 2))
+        p_bar[:, :, 0] = np.asarray(self.site_x, dtype=float)
+        g_n = np.zeros((t, n, 2))
+        g_n[:, :, 1] = 1.0
+        refs = proj.References(
+            p_bar=p_bar, g_n=g_n,
+            G=np.broadcast_to(np.asarray(self.G, dtype=float), (t, n)).copy(),
+            level=float(self.level), time=np.asarray(p["time"].values, dtype=float),
+            method="given", length_units=str(self.attrs["length_units"]),
+        )
+        values = np.asarray(p.values, dtype=float)
+        return proj.Projection(
+            references=refs, p_tilde=values, positions=p_bar[None] + values[..., None] * g_n[None],
+            members=np.asarray(p["member"].values), excluded=np.zeros(m, dtype=bool),
+        )
+
     def stationary_covariance(self) -> np.ndarray:
         """``P = A_d P A_dᵀ + Q_d``, the stationary state covariance (discrete Lyapunov)."""
         return scipy.linalg.solve_discrete_lyapunov(self.A_d, self.Q_d)
