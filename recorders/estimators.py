@@ -327,8 +327,9 @@ def linear_system(
 
 
 @dataclass(frozen=True)
-class IntegratedSystem:
-    """The integrated FP + vehicle system of eqs. (4)–(6) at one gradient ``G``.
+class IntegratedSystem(LinearSystem):
+    """The integrated FP + vehicle system of eqs. (4)–(6) at one gradient ``G``: a
+    :class:`LinearSystem` (its matrices ``A … Sv``) with the models it was built from.
 
     State ``x = [x_p; x_q]`` (``n = n_p + n_q``), control ``u`` (N), measurement
     ``z = [z^φ; z^q]`` (2N), estimated output ``p̃ = C_y x + v``.
@@ -358,22 +359,9 @@ class IntegratedSystem:
     fleet: Fleet
     G: np.ndarray
     r_phi: float
-    A: np.ndarray
-    B: np.ndarray
-    Q: np.ndarray
-    H: np.ndarray
-    R: np.ndarray
-    S: np.ndarray
-    Cy: np.ndarray
-    Rv: np.ndarray
-    Sv: np.ndarray
     H_phi0: np.ndarray
     H_q: np.ndarray
     W_error: np.ndarray
-
-    @property
-    def n_states(self) -> int:
-        return int(self.A.shape[0])
 
     @property
     def n_p(self) -> int:
