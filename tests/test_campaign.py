@@ -266,6 +266,15 @@ def test_a_write_failure_removes_the_partial_log_and_exits_1(tmp_path):
     assert not [p for p in out.rglob("*") if p.is_file() and p.name != LOCK_NAME]
 
 
+def test_ensemble_under_a_file_size_limit_is_one_line_and_leaves_nothing(tmp_path):
+    proc = _cli("ensemble", "chained-mass", "--members", "5", "-o", str(tmp_path / "x.nc"),
+                limit_kb=50)
+    assert proc.returncode == 1, proc.stderr  # not -11 (the HDF5 library's segfault)
+    assert proc.stderr.strip().splitlines() == [
+        f"pursuit-replay ensemble: error: File too large: {tmp_path / 'x.nc'}"]
+    assert list(tmp_path.iterdir()) == []
+
+
 # --------------------------------------------------------------------------------------------
 # Bounded work, bad recipes
 

@@ -107,11 +107,29 @@ def _build(args: argparse.Namespace, name: str) -> int:
 
 
 def _write(ds: Any, out: Path) -> None:
+    """Write the ensemble to a temporary name beside ``out`` and rename it into place.
+
+    A NetCDF file is encoded in memory first and then written with plain file I/O: a write
+    failure (disk full, a file-size limit) is then an ``OSError`` here, never an HDF5 library
+    failing inside its own write (which can end the process), and the partial file is removed.
+    """
+    import contextlib
+    import os
+    import shutil
+
     from recorders.ensembles.cache import netcdf_engine
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.partial")
     if out.suffix == ".zarr":
-        ds.to_zarr(out, mode="w", consolidated=False)
+        try:
+            ds.to_zarr(tmp, mode="w-", consolidated=False)
+            if out.is_dir() and not out.is_symlink():
+                shutil.rmtree(out)
+            os.replace(tmp, out)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
         return
     engine = netcdf_engine()
     enc: dict[str, Any]
@@ -119,12 +137,16 @@ def _write(ds: Any, out: Path) -> None:
         enc = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
     else:
         enc = {"zlib": True, "complevel": 1, "shuffle": True}
-    tmp = out.with_name(f".{out.name}.tmp")
+    data = ds.to_netcdf(engine=engine, encoding={"phi": enc})
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
     try:
-        ds.to_netcdf(tmp, engine=engine, encoding={"phi": enc})
-        tmp.replace(out)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(out)) from None
     finally:
-        if tmp.exists():
+        with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
 
 
