@@ -356,9 +356,9 @@ def test_chained_mass_lower_bound_lowest_exact_at_or_below_true_models():
 @pytest.mark.slow
 def test_chained_mass_ranking_with_project_ensemble_and_identification():
     from recorders import identification as ident
-    from recorders.ensembles import chained_mass as ens
+    from recorders.ensembles.chained_mass import chained_mass
 
-    cm = ens.chained_mass(members=41, steps=176, seed=4)
+    cm = chained_mass(members=41, steps=176, seed=4)
     data = np.asarray(cm.p_tilde)[:25]  # identification members; 25..40 are held out
     model = ident.identify_stochastic(data, 16)
     local = ident.identify_local(data)
