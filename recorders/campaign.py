@@ -137,19 +137,20 @@ class LogStatus:
 
 
 def read_log_status(path: str | os.PathLike[str]) -> LogStatus:
-    """The configuration and status of one log, reading only its metadata records.
+    """The configuration and status of one log, through the consumer side's one scan core.
 
-    Built on the analyzer's filtered reader (metadata only, data-section CRC checked); any
-    failure to read is an ``unreadable`` status, never an exception.
+    :func:`pursuit_replay.scan.log_status` decodes no message, checks every CRC and the
+    contract's values; any file that is not a good log (a reading or contract error, an OS
+    error) is an ``unreadable`` status, never an exception.
     """
-    from pursuit_replay.analysis import read_log_arrays
+    from pursuit_replay.errors import LogError
+    from pursuit_replay.scan import log_status
 
     try:
-        log = read_log_arrays(path, (), messages=False, require=False)
-    except Exception as exc:  # noqa: BLE001 - any file that is not a good log: not done
+        st = log_status(path)
+    except (LogError, OSError) as exc:
         return LogStatus({}, "unreadable", False, None, f"{type(exc).__name__}: {exc}")
-    steps = log.steps_recorded if isinstance(log.steps_recorded, int) else None
-    return LogStatus(dict(log.config), str(log.status), bool(log.truncated), steps)
+    return LogStatus(dict(st.config), str(st.status), bool(st.truncated), st.steps_recorded)
 
 
 # --------------------------------------------------------------------------------------------
