@@ -27,14 +27,14 @@ declared size; the total decompressed bytes per file and the records inside chun
 nothing (neither message nor definition) are capped. Array sizes from the metadata are never
 allocated before the data confirm them.
 
-Why our own parser, not mcap's. mcap's public readers build one Python object per record:
-on a 176-step mission log (1,584 messages in 176 chunks) ``NonSeekingReader.iter_messages`` plus
-``json.loads`` reads about 50k msgs/s here, and its ``StreamReader`` alone (no JSON) about
-120k msgs/s, while a Fig. 10 analysis needs two of the nine topics decoded. Walking the records
-with ``struct.unpack_from`` on the decompressed chunk, keeping zero-copy views of the wanted
-payloads and decoding them with one ``orjson`` call per topic, analyzes the same logs at about
-6× the bare mcap read + JSON decode (``benchmarks/bench_read.py`` prints both in one run). mcap's
-public ``Writer`` and readers remain the reference the tests hold this parser against.
+Why our own parser, not mcap's public readers. They build one Python object per record. On
+ten 176-step synthetic mission logs (15,840 messages in 1,760 chunks; one run, this 2-core
+machine under load), taking mcap's ``make_reader(f).iter_messages()`` plus ``json.loads`` as
+1×: mcap's ``StreamReader`` over every record, no JSON, is 1.7×; this scan of every record, no
+JSON, is 9.1×; and :func:`read_log` of the two topics a Fig. 10 analysis needs, decoded and
+every value checked, is 7.0×. mcap's public ``Writer`` and readers remain the reference the
+tests hold this parser against (``tests/test_scan.py``, ``tests/test_foreign_writers.py``);
+``benchmarks/bench_read.py`` prints the figures.
 
 Nothing in a log is executed: messages and metadata are JSON, attachments are bytes.
 """

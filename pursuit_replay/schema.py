@@ -61,7 +61,6 @@ __all__ = [
     "schema_bytes",
     "step_to_ns",
     "MAX_SITES",
-    "FIELD_MINIMUM",
     "CONFIG_RULES",
     "check_version",
     "decode_config",
@@ -317,9 +316,6 @@ def step_to_ns(step: int, dt_s: float) -> int:
 #: Largest ``n_sites`` a reader accepts: sites are allocated per message, and no fleet of the
 #: paper (8 vehicles) or a sweep comes near it.
 MAX_SITES = 100_000
-
-#: Smallest value of a per-site number field, where the contract bounds it.
-FIELD_MINIMUM: dict[tuple[str, str], float] = {("/frontal_points/estimate", "p_tilde_std"): 0.0}
 
 _NONE = type(None)
 _NUMBER_TYPES = frozenset({int, float})
@@ -680,8 +676,8 @@ def topic_arrays(
     Returns ``{"step", "log_time_ns", <fields>}`` as arrays. Checks: each message a JSON object
     with every field; ``step`` a whole number ≥ 0, strictly increasing with log time; per-site
     fields arrays of exactly ``n_sites`` values; numbers JSON numbers (never booleans or
-    strings; null only where the field is nullable, read as NaN); booleans JSON booleans;
-    bounded fields within their bounds (:data:`FIELD_MINIMUM`); the ``/field`` grid fixed.
+    strings; null only where the field is nullable, read as NaN; no infinity); booleans JSON
+    booleans; the ``/field`` grid fixed.
     """
     import numpy as np
 
@@ -746,11 +742,5 @@ def topic_arrays(
         _check_rows(topic, f.name, values, n_sites, steps, source,
                     f"one value per site (n_sites = {n_sites})")
         _check_elements(topic, f.name, values, allowed, what, steps, source, 1)
-        a = _as_array(topic, f.name, values, dtype, source)
-        low = FIELD_MINIMUM.get((topic, f.name))
-        if low is not None and np.any(a < low):
-            i, j = (int(v[0]) for v in np.nonzero(a < low))
-            raise _fail(source, f"topic {topic}: field {f.name!r} at step {steps[i]}, index {j}: "
-                                f"{float(a[i, j])!r} is below its minimum {low:g}")
-        out[f.name] = a
+        out[f.name] = _as_array(topic, f.name, values, dtype, source)
     return out

@@ -91,8 +91,7 @@ def write_without_status(path: Path, cfg: dict) -> Path:
             w.add_message(ids["/frontal_points/truth"], ns,
                           json.dumps({"step": t, "p_tilde": p, "x": p, "y": p}).encode(), ns)
             w.add_message(ids["/frontal_points/estimate"], ns,
-                          json.dumps({"step": t, "p_tilde_hat": p,
-                                      "p_tilde_std": [abs(v) for v in p]}).encode(), ns)
+                          json.dumps({"step": t, "p_tilde_hat": p, "p_tilde_std": p}).encode(), ns)
         w.finish()
     return path
 

@@ -1,4 +1,4 @@
-"""Tests of ``pursuit-replay info`` (issue 2, items 6 and 8).
+"""Tests of ``pursuit-replay info`` (topics, counts, configuration, status, reasons).
 
 The fixtures are run through the real console script (a subprocess), as a user would; the
 remaining cases call ``pursuit_replay.cli.main`` in-process to stay fast.

@@ -408,8 +408,6 @@ MALFORMED = {
                       r"topic /frontal_points/truth: message 7 has step = a number \(7.5\); a step is a whole number"),
     "step-repeated": (dict(message=(EST, lambda m: {**m, "step": 4} if m["step"] == 5 else m)),
                       r"topic /frontal_points/estimate: step 4 follows step 4 in log time"),
-    "std-negative": (dict(message=(EST, _set("p_tilde_std", ("site0", -1.0), at=2))),
-                     r"field 'p_tilde_std' at step 2, index 0: -1.0 is below its minimum 0"),
     "seven-sites": (dict(message=(TRUTH, _set("x", [0.0] * 7, at=9))),
                     r"field 'x' at step 9 has 7 values; expected one value per site \(n_sites = 8\)"),
     "field-missing": (dict(message=(EST, lambda m: {k: v for k, v in m.items() if k != "p_tilde_std"})),

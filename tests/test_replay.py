@@ -1,4 +1,4 @@
-"""Tests of pursuit_replay.replay (issue 2, items 5 and 8). Every test reads fixtures/golden.mcap.
+"""Tests of pursuit_replay.replay (through the one scan core). Every test reads fixtures/golden.mcap.
 
 Expected values come from elsewhere than the reader under test: the arrays the synthetic mission
 fed the recorder, mcap's own summary-driven reader (chunk indexes, metadata indexes) with the
