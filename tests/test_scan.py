@@ -237,3 +237,38 @@ def test_readers_align_by_step_not_by_log_time(tmp_path):
         gap = open_log(path2)
     assert 17 not in gap["/frontal_points/estimate"]["step"].values
     assert 17 in gap["/frontal_points/truth"]["step"].values
+
+
+@pytest.mark.parametrize("profile", ["zstd", "none-no-crc", "unchunked-no-crc"])
+def test_random_corruption_is_a_log_error_or_a_good_read(profile, tmp_path):
+    """400 random byte changes (fixed seed) in a small log without CRCs (so the parser itself
+    meets the damage): every read either succeeds or raises LogError — never another exception."""
+    from _reencode import Profile, read_content, write_python
+
+    from recorders.synthetic import record_synthetic_mission
+
+    src = record_synthetic_mission(tmp_path / "src.mcap", n_sites=3, n_steps=6, seed=1)
+    prof = {"zstd": Profile("z", chunk_size=512),
+            "none-no-crc": Profile("n", compression="none", crcs=False, chunk_size=512),
+            "unchunked-no-crc": Profile("u", chunked=False, crcs=False)}[profile]
+    data = bytearray(write_python(read_content(src.read_bytes()), prof))
+    rng = np.random.default_rng(12345)
+    path = tmp_path / "fuzz.mcap"
+    outcomes = {"read": 0, "LogError": 0}
+    for _ in range(400):
+        b = bytearray(data)
+        for i in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
+            b[i] = int(rng.integers(0, 256))
+        if rng.random() < 0.2:  # and sometimes cut it too
+            b = b[: int(rng.integers(8, len(b)))]
+        path.write_bytes(bytes(b))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                open_log(path)
+                log_status(path)
+            except LogError:
+                outcomes["LogError"] += 1
+            else:
+                outcomes["read"] += 1
+    assert outcomes["LogError"] > 100  # the damage was real
