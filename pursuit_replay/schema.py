@@ -2,7 +2,10 @@
 
 One MCAP file per mission. Every channel uses schema encoding ``jsonschema`` and message
 encoding ``json``, so any MCAP tool (Foxglove, ``rerun mcap``, ``@mcap/core``) can decode a log
-without this package. Log time is mission time in integer nanoseconds, ``step * dt_s * 1e9``.
+without this package. Log time is in integer nanoseconds since the Unix epoch (UTC): the mission's
+start time plus the step's mission time, ``start_time_ns + step * dt_s * time_unit_s * 1e9``
+(:func:`step_to_ns`); a version-1 log has no start time (its log time is mission time from 0).
+Readers align topics by the ``step`` every message carries, never by log time.
 Every per-step channel carries **all N sites in one message** (arrays indexed by site), one
 message per topic per step; every message also carries its integer ``step``.
 
@@ -30,7 +33,8 @@ Once per log:
 
 Schema version. :data:`SCHEMA_VERSION` appears in every JSON Schema (``x-schema-version``), in
 every MCAP schema name (``...@<version>``) and in the mission metadata. A reader refuses a
-version it does not know.
+version it does not know. Version 2 changed only the log-time rule (a real time origin,
+``start_time`` and ``time_unit_s`` in the configuration); version-1 logs stay readable.
 """
 
 from __future__ import annotations
@@ -51,16 +55,19 @@ __all__ = [
     "REQUIRED_TOPICS",
     "OPTIONAL_TOPICS",
     "CONFIG_FIELDS",
+    "OPTIONAL_CONFIG_FIELDS",
     "REQUIRED_CONFIG",
     "Status",
     "json_schema",
     "schema_name",
     "schema_bytes",
     "step_to_ns",
+    "parse_start_time",
+    "time_origin",
 ]
 
-SCHEMA_VERSION = "1"
-SUPPORTED_SCHEMA_VERSIONS: frozenset[str] = frozenset({"1"})
+SCHEMA_VERSION = "2"
+SUPPORTED_SCHEMA_VERSIONS: frozenset[str] = frozenset({"1", "2"})
 
 MISSION_METADATA = "mission"
 STATUS_METADATA = "mission_status"
@@ -229,6 +236,15 @@ CONFIG_FIELDS: dict[str, str] = {
     "scalar_units": "name of the unit Φ",
 }
 
+#: Optional configuration keys (version 2): the mission's real time origin. A producer may leave
+#: them out (or null): log time then starts at 0 and the time unit is taken as one second.
+OPTIONAL_CONFIG_FIELDS: dict[str, str] = {
+    "start_time": "wall time of step 0, UTC, ISO-8601 with a 'Z' suffix "
+    "(e.g. 2014-06-01T00:00:00Z); log time = start_time + step * dt_s * time_unit_s",
+    "time_unit_s": "seconds per unit of dt_s (the dataset's time unit; 3600 for hours); "
+    "1 when absent",
+}
+
 REQUIRED_CONFIG: tuple[str, ...] = (
     "schema_version",
     "dataset",
@@ -288,6 +304,62 @@ def schema_bytes(topic: str) -> bytes:
     return json.dumps(json_schema(topic), sort_keys=True, ensure_ascii=False).encode()
 
 
-def step_to_ns(step: int, dt_s: float) -> int:
-    """Log time of a step: mission time in integer nanoseconds (no wall clock, ever)."""
-    return int(round(step * dt_s * 1e9))
+def step_to_ns(step: int, dt_s: float, *, origin_ns: int = 0, time_unit_s: float = 1.0) -> int:
+    """Log time of a step in integer nanoseconds: ``origin_ns + step * dt_s * time_unit_s * 1e9``.
+
+    ``origin_ns`` is the mission's start time (:func:`time_origin`; 0 for a version-1 log),
+    never the wall clock of the recording machine: the same inputs give the same log.
+    """
+    return int(origin_ns) + int(round(step * dt_s * time_unit_s * 1e9))
+
+
+def parse_start_time(value: object) -> int:
+    """Nanoseconds since the Unix epoch of a ``start_time`` (ISO-8601 text or an aware datetime).
+
+    Text must name its offset (``Z`` or ``+hh:mm``); a naive time is refused rather than read
+    in the machine's time zone.
+
+    Raises
+    ------
+    ValueError
+        Not ISO-8601, no offset, or not a string / datetime.
+    """
+    from datetime import datetime, timezone
+
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            when = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith(("Z", "z")) else text)
+        except ValueError:
+            raise ValueError(f"start_time {value!r} is not an ISO-8601 date and time "
+                             "(e.g. 2014-06-01T00:00:00Z)") from None
+    elif isinstance(value, datetime):
+        when = value
+    else:
+        raise ValueError(f"start_time must be ISO-8601 text or a datetime, got {value!r}")
+    if when.tzinfo is None or when.utcoffset() is None:
+        shown = value.isoformat() if isinstance(value, datetime) else value
+        raise ValueError(f"start_time {shown!r} has no UTC offset; write it in UTC with a 'Z' "
+                         "suffix (e.g. 2014-06-01T00:00:00Z)")
+    delta = when.astimezone(timezone.utc) - datetime(1970, 1, 1, tzinfo=timezone.utc)
+    return (delta.days * 86_400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1000
+
+
+def time_origin(config: dict) -> tuple[int, float]:
+    """``(origin_ns, time_unit_s)`` of a configuration (``(0, 1.0)`` without a start time).
+
+    Raises
+    ------
+    ValueError
+        ``start_time`` or ``time_unit_s`` is malformed.
+    """
+    import math
+
+    start = config.get("start_time")
+    origin = 0 if start is None else parse_start_time(start)
+    unit = config.get("time_unit_s")
+    if unit is None:
+        return origin, 1.0
+    if isinstance(unit, bool) or not isinstance(unit, (int, float)) or not (math.isfinite(unit) and unit > 0):
+        raise ValueError(f"time_unit_s must be a positive number of seconds, got {unit!r}")
+    return origin, float(unit)

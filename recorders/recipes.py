@@ -21,6 +21,8 @@ A recipe, with every key (all but ``[dataset] source`` have per-dataset defaults
     n_sites = 8                      # N
     controllers = ["non-reacting", "loners", "naive", "all-or-none", "lower-bound", "exact"]
     record_field = false             # also record the optional /field topic
+    start_time = 2014-06-01T00:00:00Z  # UTC time of step 0 (log times); default: the ensemble's
+                                     # first time where its file has dates, else none
 
     [dataset]
     source = "chained-mass"          # chained-mass | double-gyre | kuroshio-front | path.nc / path.zarr
@@ -112,6 +114,7 @@ __all__ = [
     "parse_name_list",
     "parse_float_list",
     "controller_channel",
+    "mission_time_origin",
 ]
 
 DatasetName = Literal["chained-mass", "double-gyre", "kuroshio-front"]
@@ -288,6 +291,9 @@ class Recipe:
     description: str = ""
     #: vehicle speed limit |u| ≤ u_max per step (length units; None: none), the paper's P2 umax
     vehicle_u_max: float | None = None
+    #: UTC time of step 0 as canonical ISO-8601 text (``...Z``), or None (see
+    #: :func:`mission_time_origin`)
+    start_time: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The recipe as plain JSON-able values (for hashing and for the log's configuration)."""
@@ -383,7 +389,7 @@ def load_recipe(source: str | os.PathLike[str]) -> Recipe:
 _TOP_KEYS = (
     "name", "description", "seed", "common_random_numbers", "n_sites", "controllers",
     "record_field", "dataset", "split", "projector", "identification", "channel", "noise",
-    "vehicles",
+    "vehicles", "start_time",
 )
 _SECTION_KEYS: dict[str, tuple[str, ...]] = {
     "dataset": ("source", "members", "steps", "seed", "variable", "depth", "options"),
@@ -942,13 +948,66 @@ def parse_recipe(
     vh = _get_table(data, "vehicles", faults, _SECTION_KEYS["vehicles"])
     vehicle_u_max = _get_float(vh, "u_max", "vehicles", None, faults, positive=True)
 
+    start_time = _start_time(data.get("start_time"), faults)
+
     faults.raise_if_any()
     return Recipe(
         name=name, origin=origin, dataset=dataset, split=split, n_sites=n_sites,
         projector=projector, identification=identification, controllers=tuple(controllers),
         channel=channel, noise=noise, seed=seed, common_random_numbers=crn,
         record_field=record_field, description=description, vehicle_u_max=vehicle_u_max,
+        start_time=start_time,
     )
+
+
+def _canonical_utc(ns: int) -> str:
+    from datetime import datetime, timedelta, timezone
+
+    seconds, rest = divmod(int(ns), 1_000_000_000)
+    when = datetime(1970, 1, 1, tzinfo=timezone.utc) + timedelta(seconds=seconds,
+                                                                 microseconds=rest // 1000)
+    frac = f".{when.microsecond:06d}" if when.microsecond else ""
+    return when.strftime("%Y-%m-%dT%H:%M:%S") + frac + "Z"
+
+
+def _start_time(value: Any, faults: _Faults) -> str | None:
+    """The top-level ``start_time`` (a TOML date-time or ISO-8601 text, with an offset)."""
+    from pursuit_replay.schema import parse_start_time
+
+    if value is None:
+        return None
+    try:
+        return _canonical_utc(parse_start_time(value))
+    except ValueError as exc:
+        faults.add(f"top-level 'start_time': {exc}")
+        return None
+
+
+#: Seconds per unit of an ensemble's ``time_units`` (units not listed: no real time, 1).
+_TIME_UNIT_S = {"s": 1.0, "sec": 1.0, "seconds": 1.0, "min": 60.0, "minutes": 60.0,
+                "h": 3600.0, "hours": 3600.0, "d": 86400.0, "days": 86400.0}
+
+
+def mission_time_origin(recipe: Recipe, ensemble_attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """``start_time`` and ``time_unit_s`` for a mission's configuration (its log times).
+
+    The recipe's ``start_time`` wins; otherwise the ensemble's first time where its file gives
+    dates (the loader's ``time_origin`` attribute of a CF ensemble with a time axis); otherwise
+    None. ``time_unit_s`` converts the dataset's ``time_units`` (``dt_s`` is in them) to
+    seconds; 1 for a non-dimensional time.
+    """
+    from pursuit_replay.schema import parse_start_time
+
+    start = recipe.start_time
+    origin = ensemble_attrs.get("time_origin")
+    if start is None and isinstance(origin, str):
+        try:
+            start = _canonical_utc(parse_start_time(origin if origin[-1:].isalpha() or "+" in origin[10:]
+                                                    else origin + "Z"))
+        except (ValueError, IndexError):  # a numeric description of an unusual calendar
+            start = None
+    unit = _TIME_UNIT_S.get(str(ensemble_attrs.get("time_units", "")).strip().lower(), 1.0)
+    return {"start_time": start, "time_unit_s": unit}
 
 
 def _freeze(value: Any) -> Any:

@@ -21,9 +21,11 @@ big ``/field`` snapshot); 64 KiB keeps such a step in a few chunks. Power loss i
 Encoding. Messages are encoded with orjson (NumPy arrays natively): booleans as JSON
 ``true``/``false``, numbers as the shortest decimal that round-trips the float64, and NaN or
 ±inf as ``null`` (the schema declares number fields nullable; a reader turns ``null`` back into
-NaN). Float32 input is written at float32 precision. Log time and publish time are mission time
-``schema.step_to_ns(step, dt_s)``; the message sequence number is the step. Nothing in a log
-depends on the wall clock, so the same inputs give a byte-identical file.
+NaN). Float32 input is written at float32 precision. Log time and publish time are
+``schema.step_to_ns(step, dt_s, origin_ns=start_time, time_unit_s=...)``: the configuration's
+``start_time`` (the mission's own time origin, UTC) plus mission time; the message sequence
+number is the step. Nothing in a log depends on the wall clock of the recording machine, so the
+same inputs give a byte-identical file.
 """
 
 from __future__ import annotations
@@ -116,6 +118,7 @@ def encode_config(config: Mapping[str, Any]) -> dict[str, str]:
             f"writes version {schema.SCHEMA_VERSION!r} only"
         )
     _check_config_values(cfg)
+    _check_time_origin(cfg)
     out: dict[str, str] = {}
     for key in sorted(cfg):
         try:
@@ -125,6 +128,22 @@ def encode_config(config: Mapping[str, Any]) -> dict[str, str]:
                 f"mission configuration value {key!r} cannot be encoded as JSON: {exc}"
             ) from exc
     return out
+
+
+def _check_time_origin(cfg: dict[str, Any]) -> None:
+    """Validate ``start_time`` / ``time_unit_s`` and write ``start_time`` as canonical UTC text."""
+    try:
+        origin_ns, _ = schema.time_origin(cfg)
+    except ValueError as exc:
+        raise LogError(f"mission configuration: {exc}") from None
+    if cfg.get("start_time") is not None:
+        from datetime import datetime, timedelta, timezone
+
+        seconds, ns = divmod(origin_ns, 1_000_000_000)
+        when = datetime(1970, 1, 1, tzinfo=timezone.utc) + timedelta(seconds=seconds,
+                                                                     microseconds=ns // 1000)
+        cfg["start_time"] = when.strftime("%Y-%m-%dT%H:%M:%S") + (
+            f".{when.microsecond:06d}Z" if when.microsecond else "Z")
 
 
 def _check_config_values(cfg: dict[str, Any]) -> None:
@@ -237,6 +256,7 @@ class MissionRecorder:
         self._metadata = encode_config(config)
         self._n_sites = int(config["n_sites"])
         self._dt_s = float(config["dt_s"])
+        self._origin_ns, self._time_unit_s = schema.time_origin(dict(config))
         chunk_size = operator.index(chunk_size)
         if chunk_size < 1:
             raise LogError(f"chunk_size must be a positive number of bytes, got {chunk_size}")
@@ -429,7 +449,8 @@ class MissionRecorder:
                 self._check_grid(step, msg)
             encoded.append((channel_id, orjson.dumps(msg, option=_OPT, default=_default)))
         encoded.sort()  # channel order, whatever the caller's dict order (ids are unique)
-        t_ns = schema.step_to_ns(step, self._dt_s)
+        t_ns = schema.step_to_ns(step, self._dt_s, origin_ns=self._origin_ns,
+                                 time_unit_s=self._time_unit_s)
         self._writer.add_messages(t_ns, t_ns, step, encoded)
         self._last_step = step
         self.steps_recorded += 1

@@ -460,10 +460,14 @@ def test_recorder_column_views_write_the_same_bytes_as_contiguous_arrays(tmp_pat
     assert_same_bytes(paths[0].read_bytes(), paths[1].read_bytes())
 
 
-def test_synthetic_mission_reproduces_the_golden_fixture(tmp_path):
+def test_synthetic_mission_reproduces_the_golden_fixture(tmp_path, monkeypatch):
     """fixtures/golden.mcap was recorded through mcap's own writer; the recorder on the fast
-    writer must reproduce it exactly (same mcap version named in the header)."""
+    writer must reproduce it exactly (same mcap version named in the header). The fixture is a
+    schema-version-1 log (no start time), so the recording is made as version 1."""
+    from pursuit_replay import schema
     from recorders.synthetic import record_synthetic_mission
+
+    monkeypatch.setattr(schema, "SCHEMA_VERSION", "1")
 
     golden = GOLDEN.read_bytes()
     header = next(iter(StreamReader(io.BytesIO(golden)).records))

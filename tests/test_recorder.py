@@ -264,8 +264,8 @@ def test_config_validation(tmp_path):
     del cfg["r_phi"], cfg["dt_s"]
     with pytest.raises(LogError, match="missing required key.*dt_s, r_phi"):
         MissionRecorder(tmp_path / "c.mcap", cfg)
-    with pytest.raises(LogError, match="schema_version '2'"):
-        MissionRecorder(tmp_path / "c.mcap", base_config(schema_version="2"))
+    with pytest.raises(LogError, match="schema_version '999'"):
+        MissionRecorder(tmp_path / "c.mcap", base_config(schema_version="999"))
     with pytest.raises(LogError, match="alpha must hold n_sites = 3"):
         MissionRecorder(tmp_path / "c.mcap", base_config(alpha=[0.5, 0.5]))
     with pytest.raises(LogError, match="'gains' cannot be encoded"):

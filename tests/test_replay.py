@@ -150,7 +150,10 @@ def test_golden_matches_the_synthetic_mission():
     xrt.assert_identical(log["/field"], expected_dataset("/field", mission.field_steps, dt,
                                                          mission.topics["/field"]))
     assert np.isnan(log["/field"]["phi"].values).sum() == 2 * 10  # the land cells, as NaN
-    assert {k: log.config[k] for k in mission.config} == mission.config
+    # the fixture is a schema-version-1 log (kept readable); the producer now writes version 2
+    assert log.config["schema_version"] == "1"
+    assert ({k: log.config[k] for k in mission.config if k != "schema_version"}
+            == {k: v for k, v in mission.config.items() if k != "schema_version"})
     for key, arr in mission.model.items():
         np.testing.assert_array_equal(log.model[key], arr)
 

@@ -168,6 +168,7 @@ def record_task(
     the exception propagates.
     """
     from recorders.mission import mission_config, run_mission
+    from recorders.recipes import mission_time_origin
     from recorders.recorder import MissionRecorder
 
     sset = scenario_set
@@ -181,6 +182,7 @@ def record_task(
         seed=task.seed,
     )
     config["r_phi_scaled"] = float(task.r_phi_scaled)  # exactly the task's (and file name's) value
+    config.update(mission_time_origin(r, getattr(sset.source, "attrs", None) or {}))  # log times
     record_field = bool(r.record_field and scenario.field_snapshot is not None)
     path = Path(out_dir) / task.filename
     path.parent.mkdir(parents=True, exist_ok=True)
