@@ -1,74 +1,94 @@
-"""Export one mission log to a Rerun recording (``.rrd``), headless, for review (issue 6, item 3).
+"""Export one mission log to a Rerun recording (``.rrd``), headless, for review.
 
-Everything comes from the log (DESIGN.md): the scene of the paper's Figs. 2 and 6 — the field
-φ_o, the reference front, reference and true frontal points, the C2 lines along which each FP
-and vehicle moves (§3.1, Fig. 2), the vehicles and the packets they lost (§6.1) — and the time
-series of Fig. 11: p̃, p̃ˆ and p̃ˆ − p̃ per site.
+Everything comes from the log (DESIGN.md), through :func:`pursuit_replay.scene.read_scene`: the
+scene of the paper's Figs. 2 and 6 — the field φ_o, the true front φ_o = Φ, the reference front,
+reference, true and estimated frontal points, the C2 lines along which each FP and vehicle moves
+(§3.1, Fig. 2), the vehicles and the packets they lost (§6.1) — and the time series of Fig. 11:
+p̃, p̃ˆ ± 2σ and p̃ˆ − p̃ per site.
 
-Layout (entity paths; ``world`` coordinates are the log's x, y in ``length_units``):
+Layout (entity paths). A ``Transform3D`` in Rerun applies to its entity **and every
+descendant**, so the only transform above world-coordinate data is the world frame's own:
 
 ``/map/world`` (static ``Transform3D`` scale (1, −1, 1) when ``y_up``: Rerun's 2D views draw y
 downward, rerun-io/rerun#1387, so this flip puts north up; the data underneath stay in the
 log's coordinates)
-    ``field``             φ_o snapshots, a colour-mapped ``DepthImage`` (Viridis, range fixed
-                          over the mission; land / NaN cells shown at the range minimum) placed
-                          in world coordinates by a static ``Transform3D`` (pixel → x, y)
-    ``field/contour``     the true front φ_o = Φ of each snapshot (``LineStrips2D``, contourpy)
-    ``reference/front``   polyline through the reference FPs p̄_j (the reference contour)
-    ``reference/points``  p̄_j
+    ``field``             φ_o snapshots, a ``DepthImage`` (light greyscale so the glyphs on top
+                          stay readable; range fixed over the mission; NaN cells at the range
+                          minimum), placed by its own static pixel → world ``Transform3D``. It is
+                          a leaf: nothing in world coordinates lies under it.
+    ``front/true``        the true front φ_o = Φ of each snapshot (``LineStrips2D``, contourpy)
+    ``front/reference``   polyline through the reference FPs p̄_j
+    ``reference``         p̄_j
     ``c2``                C2 lines: segments p̄_j ± L ḡn_j
-    ``fp/true``           true FPs p_o,j (white, outlined)
-    ``fp/estimate``       estimated FPs p̄_j + ḡn_j p̃ˆ_j
-    ``vehicles``          vehicle positions q_j, coloured and labelled by packet fate (sensor
-                          lost: orange "S✗", command lost: red "C✗", both: purple)
-    ``vehicles/trails``   the last ``trail`` positions of each vehicle (``LineStrips2D``)
-``/series/truth/site{j}``, ``/series/estimate/site{j}``, ``/series/error/site{j}`` (``Scalars``)
+    ``fp/true``           true FPs p_o,j (white, outlined by ``fp/true_outline``)
+    ``fp/estimate``       estimated FPs p̄_j + ḡn_j p̃ˆ_j (gold)
+    ``vehicles``          vehicles q_j, labelled with their site number, coloured by packet fate
+                          (delivered: blue; sensor lost: orange "S✗"; command lost: red "C✗";
+                          both: purple)
+    ``trails``            the last ``trail`` positions of each vehicle, one colour per site
+``/series/site{j}/{truth,estimate,upper,lower}`` p̃, p̃ˆ and p̃ˆ ± 2σ of site j (``Scalars``)
+``/series/error/site{j}`` p̃ˆ − p̃ of site j
 ``/events``  ``TextLog`` of every step with a lost packet, and of a failed or cut mission
 ``/mission`` ``TextDocument`` with the configuration and status (static)
 
-Timelines: ``step`` (sequence) and ``mission_time`` (duration, log time). Every per-step entity
-is sent with :meth:`rerun.RecordingStream.send_columns` (one call per entity, partitioned by
-step); only static styling goes through ``log``. The blueprint puts the map
-(``Spatial2DView``) on the left and, on the right, one ``TimeSeriesView`` per site (tabs), the
-error of all sites, and the events.
+Timelines: ``mission_time`` (real time since the mission start: ``step · dt_s · time_unit_s``,
+the default in the blueprint), ``step`` (sequence) and, where the log has a ``start_time``
+(schema version 2), ``utc`` (timestamps). The blueprint opens the map framed on the front's
+sector (:func:`pursuit_replay.scene.sector_bounds`), with the per-site series in tabs, the
+errors of all sites and the events beside it.
 
-One explicit :class:`rerun.RecordingStream` per export (never the global one), saved with
-``rec.save(path, default_blueprint=...)``; no viewer is spawned.
+One explicit :class:`rerun.RecordingStream` per export (never the global one), recorded into
+memory and written to disk by this module, through a temporary file renamed into place, so a
+failed write (disk full, file-size limit) raises :class:`OSError` and leaves nothing behind.
+Every per-step entity goes through :meth:`rerun.RecordingStream.send_columns` (one call per
+entity, partitioned by step); only static styling goes through ``log``.
+
+The files are written with rerun-sdk 0.46 and open in the Rerun viewer 0.46 (``rerun FILE.rrd``
+from the same wheel, or app.rerun.io at version 0.46).
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from . import schema
-from .errors import LogError
+from .errors import PursuitError
+from .scene import Scene, read_scene
 
-__all__ = ["ExportResult", "export_rrd", "build_blueprint", "MAP_ORIGIN", "WORLD"]
+__all__ = ["ExportResult", "export_rrd", "build_blueprint", "write_output", "MAP_ORIGIN", "WORLD",
+           "SITE_PALETTE", "FATE_COLORS"]
 
 MAP_ORIGIN = "/map"
 WORLD = "/map/world"
 
-_C_OK = (70, 130, 230, 255)
-_C_SENSOR = (255, 150, 30, 255)
-_C_COMMAND = (220, 40, 40, 255)
-_C_BOTH = (150, 60, 200, 255)
-_SITE_PALETTE = np.array(
-    [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-     (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)],
+#: vehicle colour by packet fate: delivered, sensor lost, command lost, both lost (RGBA)
+FATE_COLORS = np.array([(31, 119, 180, 255), (255, 140, 0, 255), (214, 39, 40, 255),
+                        (148, 60, 200, 255)], dtype=np.uint8)
+#: one colour per site (matplotlib's tab10 without its blue, orange, red and purple, which mark
+#: packet fates, then those)
+SITE_PALETTE = np.array(
+    [(44, 160, 44), (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34),
+     (23, 190, 207), (31, 119, 180), (255, 127, 14), (214, 39, 40), (148, 103, 189)],
     dtype=np.uint8,
 )
 
 
+#: the map's colour key (its title)
+MAP_KEY = ("vehicles: blue delivered, orange sensor lost, red command lost, purple both · "
+           "○ true FP, gold estimate, grey p̄")
+
+
 @dataclass(frozen=True)
 class ExportResult:
-    """What :func:`export_rrd` wrote."""
+    """What an export wrote."""
 
     path: Path
     steps: int
@@ -79,24 +99,24 @@ class ExportResult:
     seconds: float
 
 
-def build_blueprint(n_sites: int, *, title: str = "mission"):
-    """The default blueprint: the map beside the time series (per-site tabs, errors, events)."""
+def build_blueprint(scene: Scene, *, y_up: bool = True):
+    """The default blueprint: the map (framed on the front's sector) beside the time series."""
     import rerun.blueprint as rrb
 
+    n = scene.n_sites
+    x0, x1, y0, y1 = scene.sector
+    y_range = [-y1, -y0] if y_up else [y0, y1]
     site_views = [
-        rrb.TimeSeriesView(
-            name=f"site {j}: p̃, p̃ˆ, p̃ˆ − p̃",
-            origin="/series",
-            contents=[f"/series/truth/site{j}", f"/series/estimate/site{j}",
-                      f"/series/error/site{j}"],
-        )
-        for j in range(n_sites)
+        rrb.TimeSeriesView(name=f"site {j}", origin=f"/series/site{j}")
+        for j in range(n)
     ]
+    controller = str(scene.config.get("controller", "mission"))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(name=f"{title}: map", origin=MAP_ORIGIN),
+            rrb.Spatial2DView(name=f"{controller}: map · {MAP_KEY}", origin=MAP_ORIGIN,
+                              visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=y_range)),
             rrb.Vertical(
-                rrb.Tabs(*site_views, name="per site"),
+                rrb.Tabs(*site_views, name="per site: p̃, p̃ˆ ± 2σ"),
                 rrb.TimeSeriesView(name="estimation error p̃ˆ − p̃, all sites",
                                    origin="/series/error"),
                 rrb.Tabs(
@@ -107,6 +127,7 @@ def build_blueprint(n_sites: int, *, title: str = "mission"):
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="mission_time"),
         collapse_panels=True,
     )
 
@@ -117,15 +138,52 @@ def _recording_id(path: Path, config: dict[str, Any]) -> str:
     return h.hexdigest()[:32]
 
 
-def _steps_join(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices into ``a`` and ``b`` of the steps both hold (both sorted by step)."""
-    common, ia, ib = np.intersect1d(a, b, assume_unique=False, return_indices=True)
-    return ia, ib
+def write_output(path: Path, chunks: Any) -> int:
+    """Write ``chunks`` (bytes, or an iterable of bytes) to ``path``; the number of bytes.
+
+    A regular file is written to a temporary name beside it and renamed into place, so a
+    failure (disk full, a file-size limit) leaves neither a partial file nor the temporary one;
+    an existing non-regular target (a device such as ``/dev/null``) is written in place.
+
+    Raises
+    ------
+    PursuitError
+        ``path`` is a directory or its folder does not exist.
+    OSError
+        The write failed (the environment: disk full, file too large, permission).
+    """
+    if isinstance(chunks, (bytes, bytearray, memoryview)):
+        chunks = (chunks,)
+    if path.is_dir():
+        raise PursuitError(f"{path}: is a directory; give the file to write, e.g. {path / 'mission.rrd'}")
+    parent = path.parent
+    if not parent.is_dir():
+        raise PursuitError(f"{path}: folder {parent} does not exist")
+    if path.exists() and not path.is_file():  # a device or FIFO: write through
+        n = 0
+        with open(path, "wb") as f:
+            for c in chunks:
+                n += f.write(c)
+        return n
+    tmp = parent / f".{path.name}.{os.getpid()}.partial"
+    n = 0
+    try:
+        with open(tmp, "xb") as f:
+            for c in chunks:
+                n += f.write(c)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
+    return n
 
 
 def export_rrd(
-    log_path: str | os.PathLike,
-    rrd_path: str | os.PathLike,
+    log_path: str | os.PathLike[str],
+    rrd_path: str | os.PathLike[str],
     *,
     trail: int = 20,
     c2_half_length: float | None = None,
@@ -139,84 +197,75 @@ def export_rrd(
     log_path : path-like
         A mission log (pursuit_replay.schema). A truncated log exports what it holds.
     rrd_path : path-like
-        The ``.rrd`` to write (overwritten).
+        The ``.rrd`` to write (replaced only once complete).
     trail : int, keyword-only
         Number of recent positions in each vehicle's trail.
     c2_half_length : float, optional, keyword-only
-        Half length L of the drawn C2 segments; default 1.5 × the largest |p̃|, |p̃ˆ|, |q̃| of
-        the mission (5 % of the map's extent if that is zero).
+        Half length L of the drawn C2 segments; default :meth:`Scene.c2_half_length`.
     y_up : bool, keyword-only
         Flip the map so that y grows upward (see the module docstring).
     application_id : str, keyword-only
-
-    Returns
-    -------
-    ExportResult
 
     Raises
     ------
     LogError
         The log cannot be read, or lacks the topics a map needs (``/frontal_points/reference``).
+    PursuitError
+        ``rrd_path`` is a directory, or its folder does not exist.
+    OSError
+        Writing failed (nothing is left at ``rrd_path``).
     """
-    import time
+    t0 = time.perf_counter()
+    if isinstance(trail, bool) or not isinstance(trail, int) or trail < 1:
+        raise ValueError(f"trail must be a positive integer, not {trail!r}")
+    rrd_path = Path(rrd_path)
+    if rrd_path.is_dir():
+        raise PursuitError(f"{rrd_path}: is a directory; give the file to write, e.g. "
+                           f"{rrd_path / 'mission.rrd'}")
+    scene = read_scene(log_path)
+    data = recording_bytes(scene, trail=trail, c2_half_length=c2_half_length, y_up=y_up,
+                           application_id=application_id)
+    write_output(rrd_path, data)
+    return ExportResult(rrd_path, scene.n_steps, scene.n_sites,
+                        0 if scene.field is None else int(scene.field.phi.shape[0]),
+                        scene.status, scene.truncated, time.perf_counter() - t0)
 
+
+def recording_bytes(scene: Scene, *, trail: int = 20, c2_half_length: float | None = None,
+                    y_up: bool = True, application_id: str = "pursuit_replay") -> bytes:
+    """The ``.rrd`` bytes of a scene (a recording with its default blueprint)."""
     import rerun as rr
 
-    from .analysis import read_log_arrays
-
-    t0 = time.perf_counter()
-    if not isinstance(trail, int) or trail < 1:
-        raise ValueError(f"trail must be a positive integer, not {trail!r}")
-    log_path, rrd_path = Path(log_path), Path(rrd_path)
-    log = read_log_arrays(log_path, tuple(schema.TOPICS), partial=True, require=False)
-    A = log.arrays
-    cfg = log.config
-    if "/frontal_points/reference" not in A or A["/frontal_points/reference"]["step"].size == 0:
-        raise LogError(f"{log_path}: no /frontal_points/reference messages; nothing to draw a map from")
-    n = int(cfg.get("n_sites") or A["/frontal_points/reference"]["p_bar_x"].shape[1])
-
-    rec = rr.RecordingStream(application_id, recording_id=_recording_id(log_path, cfg),
+    cfg = scene.config
+    n, T = scene.n_sites, scene.n_steps
+    rec = rr.RecordingStream(application_id, recording_id=_recording_id(scene.path, cfg),
                              make_default=False, make_thread_default=False, send_properties=False)
-    rrd_path.parent.mkdir(parents=True, exist_ok=True)
-    title = f"{cfg.get('dataset', '?')} / {cfg.get('controller', '?')} / instance {cfg.get('instance', '?')}"
-    rec.save(rrd_path, default_blueprint=build_blueprint(n, title=str(cfg.get("controller", "mission"))))
-    rec.send_recording_name(f"{title} — {log_path.name}")  # no wall-clock start time is sent
+    mem = rec.memory_recording()
+    rec.send_blueprint(build_blueprint(scene, y_up=y_up), make_active=False, make_default=True)
+    rec.send_recording_name(f"{scene.title} — {scene.path.name}")
 
-    def index(topic: str) -> list:
-        a = A[topic]
-        return [rr.TimeColumn("step", sequence=a["step"]),
-                rr.TimeColumn("mission_time", duration=a["log_time_ns"] / 1e9)]
+    def index(rows: np.ndarray | slice = slice(None)) -> list:
+        idx = [rr.TimeColumn("step", sequence=scene.steps[rows]),
+               rr.TimeColumn("mission_time", duration=scene.time_s[rows])]
+        if scene.utc_ns is not None:
+            idx.append(rr.TimeColumn("utc", timestamp=scene.utc_ns[rows].astype("datetime64[ns]")))
+        return idx
 
-    def send(entity: str, topic_or_idx: Any, columns: Any) -> None:
-        idx = index(topic_or_idx) if isinstance(topic_or_idx, str) else topic_or_idx
-        rec.send_columns(entity, indexes=idx, columns=columns)
-
-    def idx_of(topic: str, sel: np.ndarray) -> list:
-        a = A[topic]
-        return [rr.TimeColumn("step", sequence=a["step"][sel]),
-                rr.TimeColumn("mission_time", duration=a["log_time_ns"][sel] / 1e9)]
+    def static(entity: str, *archetypes: Any) -> None:
+        rec.log(entity, *archetypes, static=True)
 
     # ---- static: configuration, world frame -------------------------------------------------
-    status = "truncated" if log.truncated else log.status
-    doc = [f"# {title}", "", f"log: `{log_path.name}`  ", f"status: **{status}**"
-           + (f" — {log.error}" if log.error else ""), "", "| key | value |", "|---|---|"]
+    doc = [f"# {scene.title}", "", f"log: `{scene.path.name}`  ", f"status: **{scene.status}**"
+           + (f" — {scene.error}" if scene.error else ""), "", "| key | value |", "|---|---|"]
     doc += [f"| {k} | `{json.dumps(v)}` |" for k, v in sorted(cfg.items())]
-    rec.log("/mission", rr.TextDocument("\n".join(doc), media_type=rr.MediaType.MARKDOWN), static=True)
+    static("/mission", rr.TextDocument("\n".join(doc), media_type=rr.MediaType.MARKDOWN))
     if y_up:
-        rec.log(WORLD, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        static(WORLD, rr.Transform3D(scale=[1.0, -1.0, 1.0]))
 
-    ref = A["/frontal_points/reference"]
-    p_bar = np.stack([ref["p_bar_x"], ref["p_bar_y"]], axis=-1)  # (T, N, 2)
-    g_n = np.stack([ref["g_n_x"], ref["g_n_y"]], axis=-1)
-    T = p_bar.shape[0]
-
-    # ---- field ---------------------------------------------------------------------------------
-    extent = np.concatenate([p_bar.reshape(-1, 2)])
-    field_frames = 0
-    fld = A.get("/field")
-    if fld is not None and fld["step"].size:
-        phi = np.asarray(fld["phi"], dtype=np.float32)  # (F, ny, nx)
-        xs, ys = np.asarray(fld["x"], float), np.asarray(fld["y"], float)
+    # ---- field and the true front -----------------------------------------------------------
+    fld = scene.field
+    if fld is not None:
+        phi = fld.phi.astype(np.float32)
         finite = np.isfinite(phi)
         lo, hi = (float(phi[finite].min()), float(phi[finite].max())) if finite.any() else (0.0, 1.0)
         if hi <= lo:
@@ -224,140 +273,120 @@ def export_rrd(
         if not finite.all():
             phi = np.where(finite, phi, np.float32(lo))
         F, ny, nx = phi.shape
-        dx = (xs[-1] - xs[0]) / (nx - 1) if nx > 1 else 1.0
-        dy = (ys[-1] - ys[0]) / (ny - 1) if ny > 1 else 1.0
-        rec.log(f"{WORLD}/field",
-                rr.Transform3D(translation=[xs[0] - dx / 2, ys[0] - dy / 2, 0.0], scale=[dx, dy, 1.0]),
-                rr.DepthImage.from_fields(
-                    format=rr.components.ImageFormat(width=nx, height=ny, channel_datatype="F32"),
-                    colormap=rr.components.Colormap.Viridis, depth_range=[lo, hi], meter=1.0,
-                    draw_order=-10.0),
-                static=True)
-        send(f"{WORLD}/field", "/field", rr.DepthImage.columns(buffer=phi.reshape(F, -1).view(np.uint8)))
-        field_frames = F
-        extent = np.array([[xs[0], ys[0]], [xs[-1], ys[-1]]])
-        # the true front φ_o = Φ of each snapshot
-        level = float(np.nanmean(ref["level"])) if ref["level"].size else float(cfg.get("level", 0.0))
-        strips, counts = _contours(xs, ys, phi, finite, level)
-        rec.log(f"{WORLD}/field/contour", rr.LineStrips2D.from_fields(colors=[(0, 0, 0, 255)], radii=[-2.5]),
-                static=True)
-        send(f"{WORLD}/field/contour", "/field", rr.LineStrips2D.columns(strips=strips).partition(counts))
+        dx, dy = fld.cell
+        # greyscale from 60 % to white: the field reads as a light background
+        static(f"{WORLD}/field",
+               rr.Transform3D(translation=[fld.x[0] - dx / 2, fld.y[0] - dy / 2, 0.0],
+                              scale=[dx, dy, 1.0]),
+               rr.DepthImage.from_fields(
+                   format=rr.components.ImageFormat(width=nx, height=ny, channel_datatype="F32"),
+                   colormap=rr.components.Colormap.Grayscale,
+                   depth_range=[lo - 1.5 * (hi - lo), hi], meter=1.0, draw_order=-10.0))
+        rec.send_columns(f"{WORLD}/field", indexes=index(fld.rows),
+                         columns=rr.DepthImage.columns(buffer=phi.reshape(F, -1).view(np.uint8)))
+        strips = [ln for frame in fld.contours for ln in frame]
+        counts = [len(frame) for frame in fld.contours]
+        static(f"{WORLD}/front/true",
+               rr.LineStrips2D.from_fields(colors=[(20, 20, 90, 255)], radii=[-1.5], draw_order=5.0))
+        rec.send_columns(f"{WORLD}/front/true", indexes=index(fld.rows),
+                         columns=rr.LineStrips2D.columns(strips=strips).partition(counts))
 
     # ---- reference front, reference FPs, C2 lines ---------------------------------------------
-    rec.log(f"{WORLD}/reference/front", rr.LineStrips2D.from_fields(colors=[(40, 40, 40, 255)], radii=[-1.0]),
-            static=True)
-    send(f"{WORLD}/reference/front", "/frontal_points/reference",
-         rr.LineStrips2D.columns(strips=np.ascontiguousarray(p_bar)).partition([1] * T))
-    rec.log(f"{WORLD}/reference/points", rr.Points2D.from_fields(colors=[(60, 60, 60, 255)], radii=[-3.0]),
-            static=True)
-    send(f"{WORLD}/reference/points", "/frontal_points/reference",
-         rr.Points2D.columns(positions=p_bar.reshape(-1, 2)).partition([n] * T))
-
-    tr = A.get("/frontal_points/truth")
-    es = A.get("/frontal_points/estimate")
-    vs = A.get("/vehicles/state")
-    amp = [np.abs(a[k]).max() for a, k in ((tr, "p_tilde"), (es, "p_tilde_hat"), (vs, "q_tilde"))
-           if a is not None and a[k].size and np.isfinite(a[k]).any()]
-    span = float(np.ptp(extent[:, 0]) + np.ptp(extent[:, 1])) or 1.0
-    L = c2_half_length if c2_half_length is not None else (1.5 * max(amp) if amp and max(amp) > 0 else 0.05 * span)
+    p_bar, g_n = scene.p_bar, scene.g_n
+    static(f"{WORLD}/front/reference",
+           rr.LineStrips2D.from_fields(colors=[(90, 90, 90, 200)], radii=[-0.75], draw_order=6.0))
+    rec.send_columns(f"{WORLD}/front/reference", indexes=index(),
+                     columns=rr.LineStrips2D.columns(strips=np.ascontiguousarray(p_bar)).partition([1] * T))
+    static(f"{WORLD}/reference",
+           rr.Points2D.from_fields(colors=[(70, 70, 70, 255)], radii=[-2.5], draw_order=30.0))
+    rec.send_columns(f"{WORLD}/reference", indexes=index(),
+                     columns=rr.Points2D.columns(positions=p_bar.reshape(-1, 2)).partition([n] * T))
+    L = c2_half_length if c2_half_length is not None else scene.c2_half_length()
     seg = np.stack([p_bar - L * g_n, p_bar + L * g_n], axis=2)  # (T, N, 2, 2)
-    rec.log(f"{WORLD}/c2", rr.LineStrips2D.from_fields(colors=[(120, 120, 120, 160)], radii=[-1.0]),
-            static=True)
-    send(f"{WORLD}/c2", "/frontal_points/reference",
-         rr.LineStrips2D.columns(strips=seg.reshape(T * n, 2, 2)).partition([n] * T))
+    static(f"{WORLD}/c2",
+           rr.LineStrips2D.from_fields(colors=[(110, 110, 110, 170)], radii=[-1.0], draw_order=7.0))
+    rec.send_columns(f"{WORLD}/c2", indexes=index(),
+                     columns=rr.LineStrips2D.columns(strips=seg.reshape(T * n, 2, 2)).partition([n] * T))
 
     # ---- frontal points ----------------------------------------------------------------------
-    if tr is not None and tr["step"].size:
-        pos = np.stack([tr["x"], tr["y"]], axis=-1)
-        rec.log(f"{WORLD}/fp/true", rr.Points2D.from_fields(colors=[(255, 255, 255, 255)], radii=[-5.0],
-                                                           draw_order=40.0), static=True)
-        rec.log(f"{WORLD}/fp/true_outline", rr.Points2D.from_fields(colors=[(0, 0, 0, 255)], radii=[-6.5],
-                                                                   draw_order=39.0), static=True)
-        send(f"{WORLD}/fp/true", "/frontal_points/truth",
-             rr.Points2D.columns(positions=pos.reshape(-1, 2)).partition([n] * pos.shape[0]))
-        send(f"{WORLD}/fp/true_outline", "/frontal_points/truth",
-             rr.Points2D.columns(positions=pos.reshape(-1, 2)).partition([n] * pos.shape[0]))
-    if es is not None and es["step"].size:
-        ie, ir = _steps_join(es["step"], ref["step"])
-        est = p_bar[ir] + g_n[ir] * es["p_tilde_hat"][ie][..., None]
-        rec.log(f"{WORLD}/fp/estimate", rr.Points2D.from_fields(colors=[(255, 215, 0, 255)], radii=[-4.0],
-                                                               draw_order=45.0), static=True)
-        send(f"{WORLD}/fp/estimate", idx_of("/frontal_points/estimate", ie),
-             rr.Points2D.columns(positions=est.reshape(-1, 2)).partition([n] * ie.size))
+    rows = np.flatnonzero(scene.has_truth)
+    if rows.size:
+        pos = scene.p_true[rows].reshape(-1, 2)
+        static(f"{WORLD}/fp/true",
+               rr.Points2D.from_fields(colors=[(255, 255, 255, 255)], radii=[-4.5], draw_order=40.0))
+        static(f"{WORLD}/fp/true_outline",
+               rr.Points2D.from_fields(colors=[(0, 0, 0, 255)], radii=[-6.0], draw_order=39.0))
+        for ent in ("fp/true", "fp/true_outline"):
+            rec.send_columns(f"{WORLD}/{ent}", indexes=index(rows),
+                             columns=rr.Points2D.columns(positions=pos).partition([n] * rows.size))
+    rows = np.flatnonzero(scene.has_estimate)
+    if rows.size:
+        static(f"{WORLD}/fp/estimate",
+               rr.Points2D.from_fields(colors=[(240, 180, 0, 255)], radii=[-3.5], draw_order=45.0))
+        rec.send_columns(f"{WORLD}/fp/estimate", indexes=index(rows),
+                         columns=rr.Points2D.columns(positions=scene.p_est[rows].reshape(-1, 2))
+                         .partition([n] * rows.size))
 
     # ---- vehicles, trails, dropped packets ---------------------------------------------------
-    steps_v = 0
-    if vs is not None and vs["step"].size:
-        q = np.stack([vs["x"], vs["y"]], axis=-1)  # (Tv, N, 2)
-        Tv = q.shape[0]
-        steps_v = Tv
-        lost_s = _lost(A.get("/network/sensor"), vs["step"], n)
-        lost_c = _lost(A.get("/network/command"), vs["step"], n)
-        colors = np.empty((Tv, n, 4), np.uint8)
-        colors[:] = _C_OK
-        colors[lost_s & ~lost_c] = _C_SENSOR
-        colors[~lost_s & lost_c] = _C_COMMAND
-        colors[lost_s & lost_c] = _C_BOTH
-        tags = np.array(["", " S✗", " C✗", " S✗C✗"], dtype=object)[lost_s.astype(int) + 2 * lost_c.astype(int)]
-        labels = (np.array([f"v{j}" for j in range(n)], dtype=object)[None, :] + tags).ravel().tolist()
-        rec.log(f"{WORLD}/vehicles", rr.Points2D.from_fields(radii=[-6.0], draw_order=50.0), static=True)
-        send(f"{WORLD}/vehicles", "/vehicles/state",
-             rr.Points2D.columns(positions=q.reshape(-1, 2), colors=colors.reshape(-1, 4),
-                                 labels=labels).partition([n] * Tv))
+    rows = np.flatnonzero(scene.has_vehicles)
+    if rows.size:
+        q = scene.q[rows]
+        Tv = rows.size
+        ls, lc = scene.lost_sensor[rows], scene.lost_command[rows]
+        fate = ls.astype(int) + 2 * lc.astype(int)
+        # short labels (the site number) stay apart at the sector's scale; the fate is the colour
+        # (the map's title is its key) and the events log spells it out
+        labels = [str(j) for j in range(n)] * Tv
+        static(f"{WORLD}/vehicles", rr.Points2D.from_fields(radii=[-5.0], draw_order=50.0))
+        rec.send_columns(f"{WORLD}/vehicles", indexes=index(rows),
+                         columns=rr.Points2D.columns(positions=q.reshape(-1, 2),
+                                                     colors=FATE_COLORS[fate].reshape(-1, 4),
+                                                     labels=labels).partition([n] * Tv))
         # trail of vehicle j at step t: q[t-K+1 .. t, j], the first point repeated before
         # step K-1 so that every strip has K points (one (T·N, K, 2) array: rerun's fast path)
         k = min(trail, Tv)
-        rows = np.maximum(np.arange(Tv)[:, None] - (k - 1) + np.arange(k)[None, :], 0)  # (T, K)
-        strips = np.ascontiguousarray(q[rows].transpose(0, 2, 1, 3).reshape(Tv * n, k, 2))
-        rec.log(f"{WORLD}/vehicles/trails",
-                rr.LineStrips2D.from_fields(colors=[tuple(c) + (200,) for c in _SITE_PALETTE[np.arange(n) % 10]],
-                                            radii=[-1.5], draw_order=20.0), static=True)
-        send(f"{WORLD}/vehicles/trails", "/vehicles/state",
-             rr.LineStrips2D.columns(strips=strips).partition([n] * Tv))
-        # events: one line per step with a lost packet
-        ev_rows = np.flatnonzero(lost_s.any(1) | lost_c.any(1))
-        if ev_rows.size:
-            texts = [_event_text(lost_s[t], lost_c[t]) for t in ev_rows]
-            send("/events", idx_of("/vehicles/state", ev_rows),
-                 rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)))
-    if log.truncated or status != "complete":
-        last = int(max((a["step"].max() for a in A.values() if a["step"].size), default=0))
+        back = np.maximum(np.arange(Tv)[:, None] - (k - 1) + np.arange(k)[None, :], 0)  # (T, K)
+        strips = np.ascontiguousarray(q[back].transpose(0, 2, 1, 3).reshape(Tv * n, k, 2))
+        static(f"{WORLD}/trails",
+               rr.LineStrips2D.from_fields(colors=[tuple(c) + (220,) for c in SITE_PALETTE[np.arange(n) % 10]],
+                                           radii=[-1.25], draw_order=20.0))
+        rec.send_columns(f"{WORLD}/trails", indexes=index(rows),
+                         columns=rr.LineStrips2D.columns(strips=strips).partition([n] * Tv))
+        ev = np.flatnonzero(ls.any(1) | lc.any(1))
+        if ev.size:
+            texts = [_event_text(ls[t], lc[t]) for t in ev]
+            rec.send_columns("/events", indexes=index(rows[ev]),
+                             columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)))
+    if scene.truncated or scene.status != "complete":
         msg = ("log truncated: the file was cut before its footer; this recording holds the "
-               "complete steps before the cut" if log.truncated
-               else f"mission {status}: {log.error or 'no mission_status record'}")
-        rec.set_time("step", sequence=last)
+               "complete steps before the cut" if scene.truncated
+               else f"mission {scene.status}: {scene.error or 'no mission_status record'}")
+        last = T - 1
+        rec.set_time("step", sequence=int(scene.steps[last]))
+        rec.set_time("mission_time", duration=float(scene.time_s[last]))
         rec.log("/events", rr.TextLog(msg, level="ERROR"))
 
     # ---- time series -------------------------------------------------------------------------
-    if tr is not None and es is not None and tr["step"].size and es["step"].size:
-        it, ie = _steps_join(tr["step"], es["step"])
-        truth, hat = tr["p_tilde"][it], es["p_tilde_hat"][ie]
-        idx = idx_of("/frontal_points/truth", it)
+    rows = np.flatnonzero(scene.has_truth & scene.has_estimate)
+    if rows.size:
+        idx = index(rows)
+        truth, hat, std = scene.p_tilde[rows], scene.p_tilde_hat[rows], scene.p_tilde_std[rows]
         for j in range(n):
-            c = tuple(int(v) for v in _SITE_PALETTE[j % 10])
-            for kind, values, color, width in (
-                ("truth", truth[:, j], (0, 0, 0), 2.5),
-                ("estimate", hat[:, j], c, 1.5),
-                ("error", hat[:, j] - truth[:, j], c, 1.0),
+            c = tuple(int(v) for v in SITE_PALETTE[j % 10])
+            band = tuple(int(v) for v in (np.asarray(c) * 0.45 + 255 * 0.55))
+            for ent, values, color, width, name in (
+                (f"/series/site{j}/truth", truth[:, j], (0, 0, 0), 2.0, f"p̃ true, site {j}"),
+                (f"/series/site{j}/estimate", hat[:, j], c, 2.0, f"p̃ˆ estimate, site {j}"),
+                (f"/series/site{j}/upper", hat[:, j] + 2 * std[:, j], band, 1.0, "p̃ˆ + 2σ"),
+                (f"/series/site{j}/lower", hat[:, j] - 2 * std[:, j], band, 1.0, "p̃ˆ − 2σ"),
+                (f"/series/error/site{j}", hat[:, j] - truth[:, j], c, 1.25, f"error p̃ˆ − p̃, site {j}"),
             ):
-                ent = f"/series/{kind}/site{j}"
-                rec.log(ent, rr.SeriesLines(colors=[color], widths=[width], names=[f"{kind} {j}"]),
-                        static=True)
+                static(ent, rr.SeriesLines(colors=[color], widths=[width], names=[name]))
                 rec.send_columns(ent, indexes=idx, columns=rr.Scalars.columns(scalars=values))
     rec.flush()
+    data = mem.drain_as_bytes()
     rec.disconnect()
-    return ExportResult(rrd_path, int(T), n, field_frames, status, bool(log.truncated),
-                        time.perf_counter() - t0)
-
-
-def _lost(net: dict[str, np.ndarray] | None, steps: np.ndarray, n: int) -> np.ndarray:
-    """(T, N) bool: packet lost at that step, aligned to ``steps`` (missing rows: not lost)."""
-    out = np.zeros((steps.size, n), bool)
-    if net is None or net["step"].size == 0:
-        return out
-    i_s, i_n = _steps_join(steps, net["step"])
-    out[i_s] = ~np.asarray(net["delivered"][i_n], bool)
-    return out
+    return bytes(data)
 
 
 def _event_text(lost_s: np.ndarray, lost_c: np.ndarray) -> str:
@@ -369,17 +398,6 @@ def _event_text(lost_s: np.ndarray, lost_c: np.ndarray) -> str:
     return "; ".join(parts)
 
 
-def _contours(xs: np.ndarray, ys: np.ndarray, phi: np.ndarray, finite: np.ndarray,
-              level: float) -> tuple[list[np.ndarray], list[int]]:
-    """The level-Φ contour lines of every snapshot (contourpy), as strips and per-frame counts."""
-    import contourpy
-
-    strips: list[np.ndarray] = []
-    counts: list[int] = []
-    for k in range(phi.shape[0]):
-        z = phi[k] if finite[k].all() else np.ma.array(phi[k], mask=~finite[k])
-        gen = contourpy.contour_generator(xs, ys, z, line_type=contourpy.LineType.Separate)
-        lines = [ln for ln in gen.lines(level) if len(ln) > 1]
-        strips.extend(lines)
-        counts.append(len(lines))
-    return strips, counts
+#: errno values of a write that failed because of the environment (exit 1), not the input
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EACCES, errno.EPERM,
+                                errno.EROFS, errno.EIO})

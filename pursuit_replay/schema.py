@@ -243,6 +243,9 @@ OPTIONAL_CONFIG_FIELDS: dict[str, str] = {
     "(e.g. 2014-06-01T00:00:00Z); log time = start_time + step * dt_s * time_unit_s",
     "time_unit_s": "seconds per unit of dt_s (the dataset's time unit; 3600 for hours); "
     "1 when absent",
+    "geo_origin": "where the map is geo-referenced: {lat, lon, lat0} in degrees, the latitude and "
+    "longitude of x = y = 0 with x east and y north in km on an equirectangular projection "
+    "about latitude lat0; absent for a dataset without geography",
 }
 
 REQUIRED_CONFIG: tuple[str, ...] = (

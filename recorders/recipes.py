@@ -23,6 +23,8 @@ A recipe, with every key (all but ``[dataset] source`` have per-dataset defaults
     record_field = false             # also record the optional /field topic
     start_time = 2014-06-01T00:00:00Z  # UTC time of step 0 (log times); default: the ensemble's
                                      # first time where its file has dates, else none
+    geo_origin = { lat = 24.9, lon = 121.9 }  # lat/lon of x = y = 0 (km grids); default: the
+                                     # ensemble file's lon/lat where it has them, else none
 
     [dataset]
     source = "chained-mass"          # chained-mass | double-gyre | kuroshio-front | path.nc / path.zarr
@@ -115,6 +117,7 @@ __all__ = [
     "parse_float_list",
     "controller_channel",
     "mission_time_origin",
+    "mission_geo_origin",
 ]
 
 DatasetName = Literal["chained-mass", "double-gyre", "kuroshio-front"]
@@ -294,6 +297,8 @@ class Recipe:
     #: UTC time of step 0 as canonical ISO-8601 text (``...Z``), or None (see
     #: :func:`mission_time_origin`)
     start_time: str | None = None
+    #: (lat, lon) in degrees of the dataset's x = y = 0, or None (see :func:`mission_geo_origin`)
+    geo_origin: tuple[float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The recipe as plain JSON-able values (for hashing and for the log's configuration)."""
@@ -389,7 +394,7 @@ def load_recipe(source: str | os.PathLike[str]) -> Recipe:
 _TOP_KEYS = (
     "name", "description", "seed", "common_random_numbers", "n_sites", "controllers",
     "record_field", "dataset", "split", "projector", "identification", "channel", "noise",
-    "vehicles", "start_time",
+    "vehicles", "start_time", "geo_origin",
 )
 _SECTION_KEYS: dict[str, tuple[str, ...]] = {
     "dataset": ("source", "members", "steps", "seed", "variable", "depth", "options"),
@@ -949,6 +954,7 @@ def parse_recipe(
     vehicle_u_max = _get_float(vh, "u_max", "vehicles", None, faults, positive=True)
 
     start_time = _start_time(data.get("start_time"), faults)
+    geo_origin = _geo_origin(data.get("geo_origin"), faults)
 
     faults.raise_if_any()
     return Recipe(
@@ -956,8 +962,46 @@ def parse_recipe(
         projector=projector, identification=identification, controllers=tuple(controllers),
         channel=channel, noise=noise, seed=seed, common_random_numbers=crn,
         record_field=record_field, description=description, vehicle_u_max=vehicle_u_max,
-        start_time=start_time,
+        start_time=start_time, geo_origin=geo_origin,
     )
+
+
+def _geo_origin(value: Any, faults: _Faults) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    ok = isinstance(value, dict) and set(value) == {"lat", "lon"} and all(
+        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        for v in value.values())
+    if not ok or not (-90 <= value["lat"] <= 90 and -180 <= value["lon"] <= 360):
+        faults.add(f"top-level 'geo_origin' must be {{ lat = DEG, lon = DEG }} (the latitude and "
+                   f"longitude of x = y = 0), got {value!r}")
+        return None
+    return (float(value["lat"]), float(value["lon"]))
+
+
+#: Earth radius of the loader's equirectangular projection (km)
+_EARTH_RADIUS_KM = 6371.0
+
+
+def mission_geo_origin(recipe: Recipe, ensemble_attrs: Mapping[str, Any], *,
+                       length_units: str, extent_y: float | None = None) -> dict[str, Any]:
+    """``{"geo_origin": {lat, lon, lat0}}`` for a mission's configuration, or ``{}``.
+
+    From the recipe's ``geo_origin`` (``lat0`` then the middle latitude of ``extent_y`` km north
+    of it), else from a CF ensemble file's lon/lat (the loader's ``lat_origin``, ``lon_origin``,
+    ``lat0``). Only grids in km are geo-referenced.
+    """
+    if str(length_units).strip().lower() != "km":
+        return {}
+    if recipe.geo_origin is not None:
+        lat, lon = recipe.geo_origin
+        lat0 = lat + (math.degrees(0.5 * extent_y / _EARTH_RADIUS_KM) if extent_y else 0.0)
+        return {"geo_origin": {"lat": lat, "lon": lon, "lat0": lat0}}
+    try:
+        lat, lon, lat0 = (float(ensemble_attrs[k]) for k in ("lat_origin", "lon_origin", "lat0"))
+    except (KeyError, TypeError, ValueError):
+        return {}
+    return {"geo_origin": {"lat": lat, "lon": lon, "lat0": lat0}}
 
 
 def _canonical_utc(ns: int) -> str:

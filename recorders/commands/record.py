@@ -168,7 +168,7 @@ def record_task(
     the exception propagates.
     """
     from recorders.mission import mission_config, run_mission
-    from recorders.recipes import mission_time_origin
+    from recorders.recipes import mission_geo_origin, mission_time_origin
     from recorders.recorder import MissionRecorder
 
     sset = scenario_set
@@ -182,7 +182,11 @@ def record_task(
         seed=task.seed,
     )
     config["r_phi_scaled"] = float(task.r_phi_scaled)  # exactly the task's (and file name's) value
-    config.update(mission_time_origin(r, getattr(sset.source, "attrs", None) or {}))  # log times
+    attrs = getattr(sset.source, "attrs", None) or {}
+    config.update(mission_time_origin(r, attrs))  # log times
+    ys = getattr(sset.source, "coords", {}).get("y") if hasattr(sset.source, "coords") else None
+    config.update(mission_geo_origin(r, attrs, length_units=scenario.length_units,
+                                     extent_y=None if ys is None else float(ys[-1] - ys[0])))
     record_field = bool(r.record_field and scenario.field_snapshot is not None)
     path = Path(out_dir) / task.filename
     path.parent.mkdir(parents=True, exist_ok=True)
