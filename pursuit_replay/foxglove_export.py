@@ -30,10 +30,10 @@ loopback port at a chosen speed.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -328,19 +328,17 @@ def export_foxglove(log_path: str | os.PathLike[str], out_path: str | os.PathLik
     if not out.parent.is_dir():
         raise PursuitError(f"{out}: folder {out.parent} does not exist")
     scene = read_scene(log_path)
-    with tempfile.TemporaryDirectory(prefix="pursuit-foxglove-") as tmp:
-        tmp_path = Path(tmp) / "export.mcap"
-        ctx = foxglove.Context()
-        writer = foxglove.open_mcap(tmp_path, allow_overwrite=True, context=ctx)
-        try:
-            ch = _channels(scene, ctx)
-            writer.write_metadata("mission", {k: json.dumps(v) for k, v in scene.config.items()})
-            for topic, msg, ns in _messages(scene, trail=trail):
-                ch[topic].log(msg, log_time=ns)
-        finally:
-            writer.close()
-        with open(tmp_path, "rb") as f:
-            write_output(out, iter(lambda: f.read(1 << 20), b""))
+    buf = io.BytesIO()  # the SDK writes into memory; this module writes the file (clean failures)
+    ctx = foxglove.Context()
+    writer = foxglove.open_mcap(buf, context=ctx)
+    try:
+        ch = _channels(scene, ctx)
+        writer.write_metadata("mission", {k: json.dumps(v) for k, v in scene.config.items()})
+        for topic, msg, ns in _messages(scene, trail=trail):
+            ch[topic].log(msg, log_time=ns)
+    finally:
+        writer.close()
+    write_output(out, buf.getbuffer())
     layout = layout_path(out)
     if out.is_file():  # not beside a device such as /dev/null
         write_output(layout, json.dumps(foxglove_layout(scene), indent=1, ensure_ascii=False).encode())

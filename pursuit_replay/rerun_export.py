@@ -106,8 +106,16 @@ def build_blueprint(scene: Scene, *, y_up: bool = True):
     n = scene.n_sites
     x0, x1, y0, y1 = scene.sector
     y_range = [-y1, -y0] if y_up else [y0, y1]
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    series = dict(  # the whole mission, not a window around the cursor
+        axis_x=rrb.TimeAxis(view_range=whole),
+        time_ranges=[rrb.VisibleTimeRange(tl, start=rrb.TimeRangeBoundary.infinite(),
+                                          end=rrb.TimeRangeBoundary.infinite())
+                     for tl in ("mission_time", "step", "utc")],
+        plot_legend=rrb.Corner2D.RightTop,
+    )
     site_views = [
-        rrb.TimeSeriesView(name=f"site {j}", origin=f"/series/site{j}")
+        rrb.TimeSeriesView(name=f"site {j}", origin=f"/series/site{j}", **series)
         for j in range(n)
     ]
     controller = str(scene.config.get("controller", "mission"))
@@ -118,7 +126,7 @@ def build_blueprint(scene: Scene, *, y_up: bool = True):
             rrb.Vertical(
                 rrb.Tabs(*site_views, name="per site: p̃, p̃ˆ ± 2σ"),
                 rrb.TimeSeriesView(name="estimation error p̃ˆ − p̃, all sites",
-                                   origin="/series/error"),
+                                   origin="/series/error", **series),
                 rrb.Tabs(
                     rrb.TextLogView(name="events", origin="/events"),
                     rrb.TextDocumentView(name="configuration", origin="/mission"),
