@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "sweep": "recorders.commands.sweep",
     "analyze": "pursuit_replay.commands.analyze",
     "export": "pursuit_replay.commands.export",
+    "view": "pursuit_replay.commands.view",
     "bench": "recorders.commands.bench",
 }
 
