@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
+import orjson
 
 from .errors import PursuitError
 from .rerun_export import FATE_COLORS, SITE_PALETTE, write_output
@@ -201,12 +202,12 @@ def _messages(scene: Scene, *, trail: int = 20) -> Iterator[tuple[str, Any, int]
                                                                 latitude=float(lat[j]), longitude=float(lon[j]),
                                                                 color=c), ns
         if scene.has_truth[t] and scene.has_estimate[t]:
-            yield "/series", {
+            yield "/series", orjson.dumps({  # pre-encoded JSON (NaN as null)
                 "step": int(scene.steps[t]), "time_s": float(scene.time_s[t]),
                 "p_tilde": _plain(scene.p_tilde[t]), "p_tilde_hat": _plain(scene.p_tilde_hat[t]),
                 "p_tilde_std": _plain(scene.p_tilde_std[t]),
                 "error": _plain(scene.p_tilde_hat[t] - scene.p_tilde[t]),
-            }, ns
+            }), ns
         ls, lc = scene.lost_sensor[t], scene.lost_command[t]
         if scene.has_vehicles[t] and (ls.any() or lc.any()):
             from .rerun_export import _event_text

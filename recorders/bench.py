@@ -17,7 +17,7 @@ figure                 what                                          baseline (s
                                                                      same logs
 ``export_s``           Rerun export of a 176-step mission with a     reading that log's topics
                        64 × 128 field per step                       alone (part of the export)
-                       (:mod:`pursuit_replay.bench_export`)
+                       (``benchmarks/bench_export.py``)
 ``speedup_2_workers``  the same sweep with 2 workers and with 1      the speed-up of 2 independent
                        (wall clock, pool start-up included; the      CPU-bound processes measured
                        logs of both compared byte for byte)          meanwhile (2 on 2 free cores)
@@ -418,9 +418,14 @@ def _component_sweep(quick: bool) -> tuple[list[Figure], dict[str, Any]]:
 
 
 def _component_export(quick: bool) -> tuple[list[Figure], dict[str, Any]]:
-    from pursuit_replay.bench_export import bench_export
+    import importlib.util
+    from pathlib import Path
 
-    d = bench_export(repeat=2 if quick else 5).to_dict()
+    where = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_export.py"
+    spec = importlib.util.spec_from_file_location("bench_export", where)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    d = mod.bench_export(repeat=2 if quick else 5).to_dict()
     figs = [
         Figure(
             "export_s", f"Rerun export, {d['steps']} steps with a "

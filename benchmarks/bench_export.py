@@ -1,7 +1,9 @@
-"""Benchmark of the Rerun exporter (issue 6, "Speed": a 176-step mission with a field per step,
-≈ 64 × 128, exported in ≤ 0.5 s).
+"""Benchmark of the exporters: a 176-step mission with a 64 × 128 field per step, exported to
+Rerun (``.rrd``) and to Foxglove (``.foxglove.mcap``), each beside the time to read the same log
+alone (:func:`pursuit_replay.scene.read_scene`, the part both exporters share), same run.
 
-:func:`bench_export` times :func:`pursuit_replay.rerun_export.export_rrd` on a given log, or on
+:func:`bench_export` times :func:`pursuit_replay.rerun_export.export_rrd` and
+:func:`pursuit_replay.foxglove_export.export_foxglove` on a given log, or on
 a mission-shaped log it writes itself with :func:`write_benchmark_log` — a minimal independent
 producer of the log contract (plain ``mcap`` Writer, orjson, zstd; this package never imports
 ``recorders``): N = 8 sites on a meandering front, T = 176 steps, every required topic and a
@@ -9,8 +11,9 @@ producer of the log contract (plain ``mcap`` Writer, orjson, zstd; this package 
 with ``record_field``.
 
 The first export in a process also pays the imports of ``rerun`` and ``contourpy``; it is
-reported apart (``first_s``) from the steady figure (``export_s``, best of ``repeat``).
-Run ``python -m pursuit_replay.bench_export [--json] [--log LOG] [--repeat R]``.
+reported apart (``first_s``) from the steady figures (best of ``repeat``).
+Run ``python benchmarks/bench_export.py [--json] [--quick] [--log LOG] [--repeat R]``;
+:func:`run` returns the figures as a JSON-able dict, each with its baseline.
 """
 
 from __future__ import annotations
@@ -27,20 +30,21 @@ from typing import Any
 
 import numpy as np
 
-from . import schema
+from pursuit_replay import schema
 
-__all__ = ["ExportBench", "write_benchmark_log", "bench_export", "main"]
+__all__ = ["ExportBench", "write_benchmark_log", "bench_export", "run", "main"]
 
 
 @dataclass(frozen=True)
 class ExportBench:
-    """Seconds per export (``export_s``: best of ``repeat``; ``mean_s``; ``first_s``: the first
-    export in this process, imports included), ``read_s`` the log-reading part of one export,
-    and the size of what was exported."""
+    """Seconds per export (``export_s``: Rerun, best of ``repeat``; ``mean_s``; ``first_s``: the
+    first export in this process, imports included; ``foxglove_s``: Foxglove, best of
+    ``repeat``), ``read_s`` reading the log alone (best of ``repeat``, same run), and the sizes."""
 
     export_s: float
     mean_s: float
     first_s: float
+    foxglove_s: float
     read_s: float
     repeat: int
     steps: int
@@ -48,6 +52,7 @@ class ExportBench:
     field_shape: tuple[int, int]
     log_bytes: int
     rrd_bytes: int
+    foxglove_bytes: int
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -125,47 +130,73 @@ def write_benchmark_log(path: str | os.PathLike, *, steps: int = 176, n_sites: i
 
 def bench_export(log: str | os.PathLike | None = None, *, repeat: int = 3,
                  workdir: str | os.PathLike | None = None) -> ExportBench:
-    """Seconds per Rerun export of ``log`` (default: a fresh :func:`write_benchmark_log`)."""
-    from .analysis import read_log_arrays
-    from .rerun_export import export_rrd
+    """Seconds per Rerun and Foxglove export of ``log`` (default: a fresh
+    :func:`write_benchmark_log`), beside reading it alone."""
+    from pursuit_replay.foxglove_export import export_foxglove
+    from pursuit_replay.rerun_export import export_rrd
+    from pursuit_replay.scene import read_scene
 
-    if not isinstance(repeat, int) or repeat < 1:
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
         raise ValueError(f"repeat must be a positive integer, not {repeat!r}")
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         log_path = Path(log) if log is not None else write_benchmark_log(Path(tmp) / "bench.mcap")
-        out = Path(tmp) / "bench.rrd"
+        out, fox = Path(tmp) / "bench.rrd", Path(tmp) / "bench.foxglove.mcap"
         t0 = time.perf_counter()
         first = export_rrd(log_path, out)
         first_s = time.perf_counter() - t0
-        times = []
-        for _ in range(repeat):
+        export_foxglove(log_path, fox)  # warm its imports too
+        rrd_t, fox_t, read_t = [], [], []
+        for _ in range(repeat):  # interleaved, so load changes hit all three alike
+            t0 = time.perf_counter()
+            scene = read_scene(log_path)
+            read_t.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             export_rrd(log_path, out)
-            times.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        arrays = read_log_arrays(log_path, tuple(schema.TOPICS), partial=True, require=False)
-        read_s = time.perf_counter() - t0
-        fld = arrays.arrays.get("/field", {}).get("phi")
-        shape = tuple(fld.shape[1:]) if fld is not None else (0, 0)
-        return ExportBench(min(times), float(np.mean(times)), first_s, read_s, repeat, first.steps,
-                           first.n_sites, shape, log_path.stat().st_size, out.stat().st_size)
+            rrd_t.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            export_foxglove(log_path, fox)
+            fox_t.append(time.perf_counter() - t0)
+        shape = tuple(scene.field.phi.shape[1:]) if scene.field is not None else (0, 0)
+        return ExportBench(min(rrd_t), float(np.mean(rrd_t)), first_s, min(fox_t), min(read_t), repeat,
+                           first.steps, first.n_sites, shape, log_path.stat().st_size,
+                           out.stat().st_size, fox.stat().st_size)
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """The export figures, each with its baseline (reading the log alone, same run)."""
+    b = bench_export(repeat=2 if quick else 5)
+    d = b.to_dict()
+    return {
+        "rerun_export_s": {"value": b.export_s, "unit": "s", "target": "≤ 0.5 s",
+                           "baseline": {"name": "read_log_s", "value": b.read_s,
+                                        "what": "reading the same log alone (read_scene), same run"}},
+        "foxglove_export_s": {"value": b.foxglove_s, "unit": "s", "target": "≤ 0.5 s",
+                              "baseline": {"name": "read_log_s", "value": b.read_s,
+                                           "what": "reading the same log alone (read_scene), same run"}},
+        "details": d,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pursuit_replay.bench_export",
-                                     description="seconds per Rerun export of a mission log")
+    parser = argparse.ArgumentParser(prog="python benchmarks/bench_export.py",
+                                     description="seconds per Rerun / Foxglove export of a mission log")
     parser.add_argument("--log", default=None, help="a mission log (default: a synthetic one)")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="fewer repeats (run(quick=True))")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    b = bench_export(args.log, repeat=args.repeat)
+    if args.json and args.log is None:
+        print(json.dumps(run(quick=args.quick)))
+        return 0
+    b = bench_export(args.log, repeat=2 if args.quick else args.repeat)
     if args.json:
         print(json.dumps(b.to_dict()))
     else:
-        print(f"export: {b.export_s:.3f} s per export (best of {b.repeat}; mean {b.mean_s:.3f} s; "
-              f"first, with imports, {b.first_s:.3f} s; reading the log {b.read_s:.3f} s) — "
-              f"{b.steps} steps, {b.n_sites} sites, field {b.field_shape[0]}×{b.field_shape[1]}, "
-              f"log {b.log_bytes / 1e6:.1f} MB → rrd {b.rrd_bytes / 1e6:.1f} MB")
+        print(f"Rerun export {b.export_s:.3f} s, Foxglove export {b.foxglove_s:.3f} s (best of "
+              f"{b.repeat}); reading the log alone {b.read_s:.3f} s; first export with imports "
+              f"{b.first_s:.3f} s — {b.steps} steps, {b.n_sites} sites, field "
+              f"{b.field_shape[0]}×{b.field_shape[1]}, log {b.log_bytes / 1e6:.1f} MB → rrd "
+              f"{b.rrd_bytes / 1e6:.1f} MB, foxglove {b.foxglove_bytes / 1e6:.1f} MB")
     return 0
 
 
