@@ -51,7 +51,7 @@ __all__ = ["FoxgloveResult", "export_foxglove", "serve_foxglove", "foxglove_layo
            "layout_path", "geo_of", "EARTH_RADIUS_KM"]
 
 #: radius of the equirectangular projection a ``geo_origin`` refers to (km)
-EARTH_RADIUS_KM = 6371.0
+EARTH_RADIUS_KM = 6371.0088  # IUGG mean radius, as the CF loader projects with
 FRAME = "world"
 
 

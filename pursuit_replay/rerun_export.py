@@ -63,8 +63,8 @@ import numpy as np
 from .errors import PursuitError
 from .scene import Scene, read_scene
 
-__all__ = ["ExportResult", "export_rrd", "build_blueprint", "write_output", "MAP_ORIGIN", "WORLD",
-           "SITE_PALETTE", "FATE_COLORS"]
+__all__ = ["ExportResult", "export_rrd", "recording_bytes", "build_blueprint", "write_output",
+           "MAP_ORIGIN", "WORLD", "MAP_KEY", "SITE_PALETTE", "FATE_COLORS", "ENVIRONMENT_ERRNOS"]
 
 MAP_ORIGIN = "/map"
 WORLD = "/map/world"

@@ -174,12 +174,10 @@ def read_scene(log_path: str | os.PathLike[str]) -> Scene:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a truncated log warns; the scene says so itself
         log = open_log(path)
-    class _Lazy(dict):  # decode a topic only when it is asked for (open_log caches it)
-        def get(self, topic: str, default: Any = None) -> Any:
-            return log[topic] if topic in log.topics else default
+    def topic(name: str) -> Any:  # decoded only when asked for (open_log caches it)
+        return log[name] if name in log.topics else None
 
-    ds = _Lazy()
-    ref = ds.get("/frontal_points/reference")
+    ref = topic("/frontal_points/reference")
     if ref is None or ref.sizes.get("time", 0) == 0:
         raise LogError(f"{path}: no /frontal_points/reference messages; nothing to draw a map from")
     cfg = dict(log.config)
@@ -193,11 +191,11 @@ def read_scene(log_path: str | os.PathLike[str]) -> Scene:
     r = {k: np.asarray(ref[k].values, float)[order] for k in ("p_bar_x", "p_bar_y", "g_n_x", "g_n_y", "level")}
     p_bar = np.stack([r["p_bar_x"], r["p_bar_y"]], -1)
     g_n = np.stack([r["g_n_x"], r["g_n_y"]], -1)
-    tr, has_truth = _aligned(ds.get("/frontal_points/truth"), steps, ("p_tilde", "x", "y"), n)
-    es, has_est = _aligned(ds.get("/frontal_points/estimate"), steps, ("p_tilde_hat", "p_tilde_std"), n)
-    vs, has_veh = _aligned(ds.get("/vehicles/state"), steps, ("x", "y", "q_tilde"), n)
-    sn, _ = _aligned(ds.get("/network/sensor"), steps, ("delivered",), n, fill=True)
-    cm, _ = _aligned(ds.get("/network/command"), steps, ("delivered",), n, fill=True)
+    tr, has_truth = _aligned(topic("/frontal_points/truth"), steps, ("p_tilde", "x", "y"), n)
+    es, has_est = _aligned(topic("/frontal_points/estimate"), steps, ("p_tilde_hat", "p_tilde_std"), n)
+    vs, has_veh = _aligned(topic("/vehicles/state"), steps, ("x", "y", "q_tilde"), n)
+    sn, _ = _aligned(topic("/network/sensor"), steps, ("delivered",), n, fill=True)
+    cm, _ = _aligned(topic("/network/command"), steps, ("delivered",), n, fill=True)
     p_true = np.stack([tr["x"], tr["y"]], -1)
     p_est = p_bar + g_n * es["p_tilde_hat"][..., None]
     q = np.stack([vs["x"], vs["y"]], -1)
@@ -214,7 +212,7 @@ def read_scene(log_path: str | os.PathLike[str]) -> Scene:
                              for s in steps], np.int64)
 
     field = None
-    fd = ds.get("/field")
+    fd = topic("/field")
     if fd is not None and fd.sizes.get("time", 0):
         fsteps = np.asarray(fd["step"].values, np.int64)
         keep = np.isin(fsteps, steps)

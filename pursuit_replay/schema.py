@@ -245,7 +245,7 @@ OPTIONAL_CONFIG_FIELDS: dict[str, str] = {
     "1 when absent",
     "geo_origin": "where the map is geo-referenced: {lat, lon, lat0} in degrees, the latitude and "
     "longitude of x = y = 0 with x east and y north in km on an equirectangular projection "
-    "about latitude lat0; absent for a dataset without geography",
+    "about latitude lat0 (Earth radius 6371.0088 km); absent for a dataset without geography",
 }
 
 REQUIRED_CONFIG: tuple[str, ...] = (

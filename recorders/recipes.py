@@ -980,7 +980,7 @@ def _geo_origin(value: Any, faults: _Faults) -> tuple[float, float] | None:
 
 
 #: Earth radius of the loader's equirectangular projection (km)
-_EARTH_RADIUS_KM = 6371.0
+_EARTH_RADIUS_KM = 6371.0088  # IUGG mean radius (recorders.ensembles.loader)
 
 
 def mission_geo_origin(recipe: Recipe, ensemble_attrs: Mapping[str, Any], *,

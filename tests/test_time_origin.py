@@ -97,7 +97,7 @@ def test_recipe_start_time_and_geo_origin():
                                                             "time_unit_s": 3600.0}
     g = mission_geo_origin(r, {}, length_units="km", extent_y=180.0)["geo_origin"]
     assert (g["lat"], g["lon"]) == (24.9, 121.9)
-    assert g["lat0"] == pytest.approx(24.9 + np.degrees(90.0 / 6371.0))
+    assert g["lat0"] == pytest.approx(24.9 + np.degrees(90.0 / 6371.0088))
     assert mission_geo_origin(r, {}, length_units="L") == {}
     with pytest.raises(RecipeError, match="no UTC offset"):
         parse_recipe(tomllib.loads('start_time = 2014-06-01T00:00:00\n[dataset]\nsource = "chained-mass"\n'))
@@ -138,3 +138,10 @@ def test_cf_ensemble_file_with_dates(tmp_path):
     assert got == {"start_time": "2012-09-15T06:00:00Z", "time_unit_s": 3600.0}
     g = mission_geo_origin(r, ens.attrs, length_units="km")["geo_origin"]
     assert (g["lat"], g["lon"]) == (pytest.approx(25.0), pytest.approx(121.0))
+    # the Foxglove export's inverse projection gives back the file's own lon/lat
+    from pursuit_replay.foxglove_export import geo_of
+
+    xy = np.stack(np.meshgrid(ens["x"].values, ens["y"].values), -1)
+    la, lo = geo_of(xy, g)
+    np.testing.assert_allclose(lo[0], lon, atol=1e-9)
+    np.testing.assert_allclose(la[:, 0], lat, atol=1e-9)
