@@ -10,8 +10,8 @@ for packets). It also derives what a picture needs and the log does not state:
 
 * the estimated FPs p̄_j + ḡn_j p̃ˆ_j;
 * the true front φ_o = Φ of each field snapshot (contourpy), in world coordinates;
-* the front's sector — the box the map opens on — from robust percentiles of the FPs and
-  vehicles (so one vehicle that ran away does not zoom the view out to the whole basin);
+* the front's sector — the box the map opens on — from robust percentiles of the reference and
+  true FPs (where the front is: a vehicle that ran away does not zoom the view out to the basin);
 * the time of each step: mission time ``step · dt_s · time_unit_s`` in seconds, and UTC where the
   configuration has a ``start_time`` (schema version 2).
 
@@ -143,7 +143,7 @@ def front_contours(x: np.ndarray, y: np.ndarray, phi: np.ndarray, level: float
     return tuple(out)
 
 
-def sector_bounds(*clouds: np.ndarray, pad: float = 0.12, lo: float = 1.0, hi: float = 99.0
+def sector_bounds(*clouds: np.ndarray, pad: float = 0.15, lo: float = 0.25, hi: float = 99.75
                   ) -> tuple[float, float, float, float]:
     """``(xmin, xmax, ymin, ymax)`` holding the central ``lo``–``hi`` percentiles of the points
     in ``clouds`` (each (..., 2)), padded by ``pad`` of the larger side on every side."""
@@ -223,7 +223,8 @@ def read_scene(log_path: str | os.PathLike[str]) -> Scene:
         level = float(np.mean(lv)) if lv.size else float(cfg.get("level", 0.0) or 0.0)
         field = Field(x, y, phi, rows, front_contours(x, y, phi, level), level)
 
-    sector = sector_bounds(p_bar, p_true, q)
+    # the front's sector: where the front is (p̄ and the true FPs), not where a vehicle ran off to
+    sector = sector_bounds(p_bar, p_true) if np.isfinite(p_true).any() else sector_bounds(p_bar, q)
     status = "truncated" if log.truncated else str(log.status)
     return Scene(
         path=path, config=cfg, status=status, error=log.error, truncated=bool(log.truncated),

@@ -367,8 +367,8 @@ def test_blueprint_frames_the_sector_and_real_time(front):
     from pursuit_replay.scene import read_scene
     sc = read_scene(log)
     x0, x1, y0, y1 = sc.sector
-    # the sector holds every p̄, true FP and vehicle, and is far smaller than the field's basin
-    for pts in (sc.p_bar, sc.p_true, sc.q):
+    # the sector holds the p̄ and true FPs, and is far smaller than the field's basin
+    for pts in (sc.p_bar, sc.p_true):
         p = pts.reshape(-1, 2)
         assert ((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)).mean() > 0.97
     assert (y1 - y0) < 0.8 * (DY * (NY - 1))
@@ -421,3 +421,16 @@ def test_unreadable_log_bad_arguments_and_cli(tmp_path, capsys):
     assert main(["export", str(FIXTURES / "not_mcap.mcap"), "-o", str(tmp_path / "n.rrd")]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.rrd"]  # no temporary files left
+
+
+def test_sector_ignores_a_runaway_and_pads():
+    from pursuit_replay.scene import sector_bounds
+
+    rng = np.random.default_rng(3)
+    front = np.stack([rng.uniform(100, 300, 4000), rng.uniform(900, 1000, 4000)], -1)
+    runaway = np.array([[5000.0, -4000.0]] * 5)  # 5 of 4005 points far away
+    x0, x1, y0, y1 = sector_bounds(front, runaway)
+    assert x1 < 400 and y0 > 800  # the runaway is left out
+    # padded by 15 % of the larger side beyond the central 99.5 %
+    side = 200 * 0.995
+    assert x0 == pytest.approx(100 - 0.15 * side, abs=2) and x1 == pytest.approx(300 + 0.15 * side, abs=2)
