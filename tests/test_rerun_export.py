@@ -367,11 +367,13 @@ def test_blueprint_frames_the_sector_and_real_time(front):
     from pursuit_replay.scene import read_scene
     sc = read_scene(log)
     x0, x1, y0, y1 = sc.sector
-    # the sector holds the p̄ and true FPs, and is far smaller than the field's basin
+    # the sector holds the p̄ and true FPs
     for pts in (sc.p_bar, sc.p_true):
         p = pts.reshape(-1, 2)
         assert ((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)).mean() > 0.97
-    assert (y1 - y0) < 0.8 * (DY * (NY - 1))
+    # the front's sector, from the FPs alone: a vehicle sent 10 basins away would not widen it
+    from pursuit_replay.scene import sector_bounds
+    assert sc.sector == sector_bounds(sc.p_bar, sc.p_true)
     # real time since the start: 3 h steps, utc from the start time
     steps, _ = column(out, f"{WORLD}/vehicles", "Points2D:positions")
     b = batches(out, f"{WORLD}/vehicles")[0]
