@@ -30,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--foxglove: replay speed, a multiple of real time (default 1)")
     parser.add_argument("--loop", action="store_true", help="--foxglove: replay again and again")
     parser.add_argument("--port", type=int, default=0,
-                        help="the web viewer's (or Foxglove server's) port (default: a free one)")
+                        help="the web viewer's port (default: a free one) or, with --foxglove, the "
+                        "server's (default 8765)")
 
 
 def viewer_kind(env: dict[str, str], *, web: bool = False) -> str:
