@@ -374,6 +374,7 @@ class Campaign:
         self._scenarios: dict[int, Scenario] = {}
         self._designs: dict[tuple[str, float], ControllerDesign] = {}
         self._attachments: dict[tuple[str, float], tuple[bytes, str]] = {}
+        self._origin: dict[str, Any] | None = None
 
     @property
     def tasks(self) -> tuple[MissionTask, ...]:
@@ -463,8 +464,27 @@ class Campaign:
         return cached
 
     def extra_config(self, task: MissionTask) -> dict[str, Any]:
-        """The campaign's content keys of a task's configuration record."""
-        return {"recipe_sha256": self.recipe_sha256, "model_sha256": self.attachment(task)[1]}
+        """The campaign's content keys of a task's configuration record, and the mission's
+        real time origin and geo-reference (the same for every task of the recipe)."""
+        return {"recipe_sha256": self.recipe_sha256, "model_sha256": self.attachment(task)[1],
+                **self._origin_config(task)}
+
+    def _origin_config(self, task: MissionTask) -> dict[str, Any]:
+        """``start_time``/``time_unit_s`` (log times) and ``geo_origin``: from the recipe, else
+        from the ensemble file (:func:`recorders.recipes.mission_time_origin`)."""
+        if self._origin is None:
+            from .recipes import mission_geo_origin, mission_time_origin
+
+            source = self.scenario_set().source
+            attrs = getattr(source, "attrs", None) or {}
+            coords = getattr(source, "coords", None)
+            ys = coords.get("y") if coords is not None else None
+            origin = dict(mission_time_origin(self.recipe, attrs))
+            origin.update(mission_geo_origin(
+                self.recipe, attrs, length_units=self.scenario(task.instance).length_units,
+                extent_y=None if ys is None else float(ys[-1] - ys[0])))
+            self._origin = origin
+        return self._origin
 
     @property
     def n_clamped(self) -> int:

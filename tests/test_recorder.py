@@ -126,7 +126,7 @@ def test_nan_is_null_on_disk_and_nan_on_reading(tmp_path):
     path = tmp_path / "nan.mcap"
     step = random_step(rng, 3)
     step["/frontal_points/truth"]["p_tilde"] = np.array([np.nan, 1.5, np.inf])
-    with MissionRecorder(path, base_config()) as rec:
+    with MissionRecorder(path, base_config(n_steps=1)) as rec:
         rec.write_step(0, step)
     with open(path, "rb") as f:  # mcap's own reader + the standard json module
         raw = {ch.topic: json.loads(m.data) for _, ch, m in make_reader(f).iter_messages()}
@@ -140,7 +140,7 @@ def test_nan_is_null_on_disk_and_nan_on_reading(tmp_path):
 
 def test_schema_records_and_encodings_on_disk(tmp_path):
     path = tmp_path / "s.mcap"
-    with MissionRecorder(path, base_config(), field_topic=True) as rec:
+    with MissionRecorder(path, base_config(n_steps=1), field_topic=True) as rec:
         rec.write_step(0, random_step(np.random.default_rng(0), 3))
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -264,8 +264,8 @@ def test_config_validation(tmp_path):
     del cfg["r_phi"], cfg["dt_s"]
     with pytest.raises(LogError, match="missing required key.*dt_s, r_phi"):
         MissionRecorder(tmp_path / "c.mcap", cfg)
-    with pytest.raises(LogError, match="schema_version '2'"):
-        MissionRecorder(tmp_path / "c.mcap", base_config(schema_version="2"))
+    with pytest.raises(LogError, match="schema_version '999'"):
+        MissionRecorder(tmp_path / "c.mcap", base_config(schema_version="999"))
     with pytest.raises(LogError, match="alpha must hold n_sites = 3"):
         MissionRecorder(tmp_path / "c.mcap", base_config(alpha=[0.5, 0.5]))
     with pytest.raises(LogError, match="'gains' cannot be encoded"):
@@ -399,3 +399,14 @@ def test_pre_encoded_attachment_bytes_equal_the_arrays_path(tmp_path):
     with pytest.raises(LogError, match="not an .npz"):
         MissionRecorder(tmp_path / "bad.mcap", base_config(),
                         attachments={schema.MODEL_ATTACHMENT: b"#!/bin/sh\n"})
+
+
+def test_closing_before_the_last_step_is_a_failure_not_complete(tmp_path):
+    """'complete' means every step of n_steps is in the log (the readers refuse anything else),
+    so a recorder closed early without an error says failed, with how far it got."""
+    path = tmp_path / "short.mcap"
+    with MissionRecorder(path, base_config(n_steps=4)) as rec:
+        rec.write_step(0, random_step(np.random.default_rng(2), 3))
+    log = open_log(path)
+    assert log.status == "failed"
+    assert log.error == "closed after 1 of n_steps = 4 steps"
