@@ -369,8 +369,11 @@ def test_seeds_depend_on_task_identity_not_order(tmp_path):
 
 
 def test_task_filename_format():
+    # the noise level is written exactly: 4 significant digits when they are exact, else all
     t = R.MissionTask("double-gyre", 7, "all-or-none", "IL", 0.0316228, 1)
-    assert t.filename == "double-gyre/all-or-none/rphi-0.03162/instance-007.mcap"
+    assert t.filename == "double-gyre/all-or-none/rphi-0.0316228/instance-007.mcap"
+    assert R.MissionTask("chained-mass", 25, "loners", "NC", 0.82, 1).filename == (
+        "chained-mass/loners/rphi-0.82/instance-025.mcap")
 
 
 # --------------------------------------------------------------------------------------------

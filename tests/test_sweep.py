@@ -211,14 +211,11 @@ def test_dask_engine_returns_logs_to_the_client(tmp_path, dask_address):
 
 def test_dask_engine_unreachable_scheduler_is_a_clear_error(tmp_path):
     pytest.importorskip("distributed")
-    from pursuit_replay.errors import RecipeError
+    from pursuit_replay.errors import UnavailableError
 
-    import dask
-
-    with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
-        with pytest.raises(RecipeError, match="Dask scheduler at tcp://127.0.0.1:9"):
-            run_chunks(_chunks(_tasks(2)), setup=_SETUP, chunk_function=_standin_chunk,
-                       out_dir=tmp_path, scheduler="tcp://127.0.0.1:9", progress=False)
+    with pytest.raises(UnavailableError, match="Dask scheduler at tcp://127.0.0.1:9 within 5 s"):
+        run_chunks(_chunks(_tasks(2)), setup=_SETUP, chunk_function=_standin_chunk,
+                   out_dir=tmp_path, scheduler="tcp://127.0.0.1:9", progress=False)
 
 
 # --------------------------------------------------------------------------------------------
