@@ -348,7 +348,7 @@ def bench_log(
         "record_over_encode_floor": times["record"] / times["encode_floor"],
         "record_files_identical_on_both_writers": identical,
         "read_vs_bare_read": rates["read"] / bare_read_best,
-        "issue_reference_msgs_per_s": {"bare_write": 75_000, "bare_read": 95_000},
+        "reference_msgs_per_s": {"bare_write": 75_000, "bare_read": 95_000},
         **sizes,
         "sigkill": kills,
     }
@@ -445,7 +445,7 @@ _WRITE_ROWS = (
 def format_bench(result: dict[str, Any]) -> str:
     """The benchmark as a small side-by-side table."""
     r = result["msgs_per_s"]
-    ref = result["issue_reference_msgs_per_s"]
+    ref = result["reference_msgs_per_s"]
     lines = [
         f"log benchmark: {result['missions']} missions × {result['n_steps']} steps × "
         f"{result['topics']} topics = {result['messages']} messages, N = {result['n_sites']}",
@@ -458,7 +458,7 @@ def format_bench(result: dict[str, Any]) -> str:
         lines.append(
             f"{label:36s}{r[key]:>10,.0f}{result['us_per_step'][key]:>10.1f}"
             f"{result['ms_per_mission'][key]:>12.2f}"
-            + (f"   (issue: ~{ref['bare_write']:,})" if key == "bare_write" else "")
+            + (f"   (reference: ~{ref['bare_write']:,})" if key == "bare_write" else "")
         )
     lines += [
         f"{'  record speed-up over mcap Writer':36s}"
@@ -470,7 +470,7 @@ def format_bench(result: dict[str, Any]) -> str:
         "",
         f"{'read into xarray (open_log)':36s}{r['read']:>10,.0f}",
         f"{'bare mcap read + json (baseline)':36s}{r['bare_read']:>10,.0f}"
-        f"   (issue: ~{ref['bare_read']:,})",
+        f"   (reference: ~{ref['bare_read']:,})",
         f"{'bare mcap seeking read + json':36s}{r['bare_read_seeking']:>10,.0f}",
         f"{'  ratio read / best bare read':36s}{result['read_vs_bare_read']:>10.2f}"
         "   (target ≥ 0.80)",
