@@ -28,7 +28,7 @@ from pursuit_replay import schema
 from pursuit_replay.cli import main
 from pursuit_replay.errors import LogError
 
-recorder = pytest.importorskip("recorders.recorder")
+from recorders import recorder
 MissionRecorder = recorder.MissionRecorder
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"

@@ -19,7 +19,7 @@ from pursuit_replay.analysis import analyze_logs
 from pursuit_replay.cli import main
 from pursuit_replay.errors import PursuitError
 
-recorder = pytest.importorskip("recorders.recorder")
+from recorders import recorder
 
 N, T = 3, 30
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
