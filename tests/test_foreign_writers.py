@@ -180,7 +180,8 @@ def test_export_of_reencoded_logs_draws_the_same(sources, tmp_path):
 
     def columns(rrd: Path) -> dict:
         out: dict = {}
-        for entity in (f"{WORLD}/vehicles", f"{WORLD}/vehicles/trails", f"{WORLD}/fp/estimate",
+        for entity in (f"{WORLD}/vehicles", f"{WORLD}/trails", f"{WORLD}/fp/estimate",
+                       f"{WORLD}/front/true",
                        f"{WORLD}/fp/true", "/series/error/site0"):
             rows = []
             for c in RrdReader(rrd).stream().filter(content=entity, is_static=False).to_chunks():
