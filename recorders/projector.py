@@ -67,6 +67,8 @@ from pursuit_replay.errors import EnsembleError, ProjectionError
 
 __all__ = [
     "Mode",
+    "Orientation",
+    "UNPLACED_CODES",
     "Feature",
     "References",
     "Rays",
@@ -94,6 +96,11 @@ __all__ = [
 
 Mode = Literal["constrained", "translation"]
 """``"constrained"``: §3.1, scalar p̃ along C2. ``"translation"``: §3.2, 2-vector p̃."""
+
+Orientation = Literal["reference", "any"]
+"""Which crossings of C2 count: ``"reference"`` only those where the instance field increases
+along C2 as the reference does (∂φ_i/∂n of the sign of ḡ, the default), ``"any"`` every one
+(Algorithm 1 as printed: the crossing closest to p̄ whatever its orientation)."""
 
 Feature = Literal["auto", "above", "below"]
 """Which side of the Φ-level set is the tracked feature (for the §3.2 centroid)."""
@@ -1297,7 +1304,21 @@ def reference_frontal_points(
 # --------------------------------------------------------------------------------------------
 
 
-def _closest_crossings(lines: list[np.ndarray], p0: np.ndarray, d: np.ndarray) -> np.ndarray:
+#: Why an FP could not be placed (``Projection.unplaced``): placed, no crossing of C2 at any
+#: window, or only crossings whose orientation is against the reference gradient's.
+UNPLACED_CODES: dict[int, str] = {
+    0: "placed",
+    1: "no crossing of C2",
+    2: "only crossings against the reference gradient's orientation",
+}
+
+
+def _closest_crossings(
+    lines: list[np.ndarray],
+    p0: np.ndarray,
+    d: np.ndarray,
+    orient: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, int, int]:
     """Per contour level, the position s on the line p0 + s d of its crossing closest to p0.
 
     ``lines`` holds, per level, the NaN-separated vertices of its contour polylines. The signed
@@ -1305,12 +1326,18 @@ def _closest_crossings(lines: list[np.ndarray], p0: np.ndarray, d: np.ndarray) -
     two bracketing vertices are the closest contour points on either side of the line for that
     crossing, and the crossing is where the chord between them meets the line (Reed & Hover
     2014, §4.1). NaN where a level does not cross.
+
+    ``orient``, if given, maps crossing positions s to True where the instance field has the
+    reference gradient's orientation there (∂φ/∂s of the same sign as ∂φ̄/∂s at p̄); other
+    crossings are discarded. Also returned: the number of levels whose closest crossing was
+    discarded so (the unoriented rule would have taken it), and the number of crossings
+    discarded in all.
     """
     n_lev = len(lines)
     out = np.full(n_lev, np.nan)
     sizes = [len(a) for a in lines]
     if sum(sizes) < 2:
-        return out
+        return out, 0, 0
     sep = np.full((1, 2), np.nan)
     pts = np.concatenate([np.concatenate([a, sep]) for a in lines])  # NaN rows split levels too
     lev = np.repeat(np.arange(n_lev), np.asarray(sizes) + 1)
@@ -1324,23 +1351,58 @@ def _closest_crossings(lines: list[np.ndarray], p0: np.ndarray, d: np.ndarray) -
         ok = (a * b <= 0) & ((a != 0) | (b != 0))  # NaN pairs (line breaks) compare False
     k = np.flatnonzero(ok)
     if k.size == 0:
-        return out
+        return out, 0, 0
     a, b = a[k], b[k]
     den = a - b
     frac = np.divide(a, den, out=np.zeros_like(a), where=den != 0)
     sv = along[k] + frac * (along[k + 1] - along[k])
     lk = lev[k]
+    n_wrong_first = n_wrong = 0
+    if orient is not None:
+        good = np.asarray(orient(sv), dtype=bool)
+        n_wrong = int((~good).sum())
+        if n_wrong:
+            order = np.lexsort((np.abs(sv), lk))
+            lo = lk[order]
+            first = np.concatenate([[True], lo[1:] != lo[:-1]])
+            n_wrong_first = int((~good[order][first]).sum())
+            sv, lk = sv[good], lk[good]
+            if sv.size == 0:
+                return out, n_wrong_first, n_wrong
     order = np.lexsort((np.abs(sv), lk))
     lk = lk[order]
     first = np.concatenate([[True], lk[1:] != lk[:-1]])
     out[lk[first]] = sv[order][first]
-    return out
+    return out, n_wrong_first, n_wrong
 
 
 def _median(v: np.ndarray) -> float:
     w = sorted(float(a) for a in v)
     n = len(w)
     return w[n // 2] if n % 2 else 0.5 * (w[n // 2 - 1] + w[n // 2])
+
+
+def _orientation_test(
+    grid: _Grid, f: np.ndarray, p0: np.ndarray, d: np.ndarray, sign: float
+) -> Callable[[np.ndarray], np.ndarray]:
+    """``s ↦ sign · (φ(p0 + (s + η) d) − φ(p0 + (s − η) d)) > 0`` on the bilinear interpolant.
+
+    η = h/2 (h the larger grid spacing): a centred difference of the field along C2 across the
+    crossing, resolving fronts down to about a cell apart.
+    """
+    eta = 0.5 * grid.h
+
+    def test(sv: np.ndarray) -> np.ndarray:
+        sv = np.asarray(sv, float)
+        hi = grid.interp(f, p0[None, :] + (sv + eta)[:, None] * d[None, :])
+        lo = grid.interp(f, p0[None, :] + (sv - eta)[:, None] * d[None, :])
+        # at the grid's edge one side is NaN: fall back to a one-sided difference
+        mid = grid.interp(f, p0[None, :] + sv[:, None] * d[None, :])
+        diff = np.where(np.isfinite(hi) & np.isfinite(lo), hi - lo,
+                        np.where(np.isfinite(hi), hi - mid, mid - lo))
+        return np.nan_to_num(sign * diff, nan=0.0) > 0
+
+    return test
 
 
 def _project_point(
@@ -1351,29 +1413,40 @@ def _project_point(
     levels: np.ndarray,
     window: int,
     max_window: int,
-) -> tuple[float, int, int]:
-    """Algorithm 1 at one site: ``(s, levels that crossed, widenings)``; s NaN if none cross."""
+    sign: float = 0.0,
+) -> tuple[float, int, int, int, int]:
+    """Algorithm 1 at one site: ``(s, levels that crossed, widenings, skipped, unplaced)``.
+
+    ``sign`` ≠ 0 keeps only crossings where ``sign · ∂φ/∂s > 0`` (the reference gradient's
+    orientation); ``skipped`` counts the levels whose closest crossing had the other orientation
+    (in the window finally used) and ``unplaced`` is a :data:`UNPLACED_CODES` key; s is NaN when
+    nothing (of the right orientation) crosses.
+    """
     if not (
         np.all(np.isfinite(p0))
         and grid.x[0] <= p0[0] <= grid.x[-1]
         and grid.y[0] <= p0[1] <= grid.y[-1]
     ):
-        return math.nan, 0, 0
+        return math.nan, 0, 0, 0, 1
+    orient = _orientation_test(grid, f, p0, d, sign) if sign else None
     half = window
     widen = 0
+    wrong_seen = False
     while True:
         sy, sx = grid.window(p0, half)
         sub = f[sy, sx]
+        skipped = 0
         if sub.shape[0] >= 2 and sub.shape[1] >= 2:
-            s = _closest_crossings(
-                _contour_lines(grid.X[sy, sx], grid.Y[sy, sx], sub, levels), p0, d
+            s, skipped, n_wrong = _closest_crossings(
+                _contour_lines(grid.X[sy, sx], grid.Y[sy, sx], sub, levels), p0, d, orient
             )
+            wrong_seen = wrong_seen or n_wrong > 0
             found = s[np.isfinite(s)]
             if found.size:
-                return _median(found), int(found.size), widen
+                return _median(found), int(found.size), widen, skipped, 0
         covers = sy.start == 0 and sx.start == 0 and sy.stop == grid.ny and sx.stop == grid.nx
         if covers or half >= max_window:
-            return math.nan, 0, widen
+            return math.nan, 0, widen, skipped, 2 if wrong_seen else 1
         half *= 2
         widen += 1
 
@@ -1410,6 +1483,11 @@ class Projection:
         How many of the contour-family levels crossed (0 = FP not placed).
     widened : ndarray (M, T, N) int
         How many times the search window was doubled.
+    skipped : ndarray (M, T, N) int
+        Contour-family levels whose closest crossing was skipped for having the orientation
+        opposite to the reference gradient's (another front, e.g. the far flank of a meander).
+    unplaced : ndarray (M, T, N) int8
+        Why an FP was not placed (:data:`UNPLACED_CODES`; 0 = placed).
     settings : dict
         The options used (window, n_levels, level_step, outlier_z, sigma_floor, jump_max).
     """
@@ -1424,6 +1502,8 @@ class Projection:
     reasons: tuple[str, ...] = ()
     n_crossing: np.ndarray | None = None
     widened: np.ndarray | None = None
+    skipped: np.ndarray | None = None
+    unplaced: np.ndarray | None = None
     settings: Mapping[str, Any] = field(default_factory=dict)
 
     @property
@@ -1512,6 +1592,11 @@ class Projection:
             ds["n_crossing"] = (("member", "time", "site"), self.n_crossing)
         if self.widened is not None:
             ds["widened"] = (("member", "time", "site"), self.widened)
+        if self.skipped is not None:
+            ds["skipped_against_orientation"] = (("member", "time", "site"), self.skipped)
+        if self.unplaced is not None:
+            ds["unplaced"] = (("member", "time", "site"), self.unplaced)
+            ds["unplaced"].attrs["flag_meanings"] = json.dumps(UNPLACED_CODES)
         return ds
 
 
@@ -1523,22 +1608,44 @@ def _robust_z(v: np.ndarray, floor: float) -> np.ndarray:
     return np.abs(v - med) / sigma
 
 
-def _detect_outliers(
-    p_tilde: np.ndarray, *, z_max: float, excursion_z: float, floor: float, jump_max: float | None
-) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """P5 outlier realizations.
+def _where(score: np.ndarray, i: int) -> str:
+    """``step t, site j`` of member i's largest score (``score`` (M, T, N[, 2]))."""
+    a = np.nan_to_num(np.asarray(score[i], float), nan=-np.inf)
+    if a.ndim == 3:
+        a = a.max(axis=-1)
+    t, j = np.unravel_index(int(np.argmax(a)), a.shape)
+    return f"step {int(t)}, site {int(j)}"
 
-    A member is excluded when (a) some FP could not be placed; (b) with M ≥ 3, the robust
-    z-score of its step Δp̃(t) = p̃(t+1) − p̃(t) against the other members at the same step and
-    site exceeds ``z_max`` anywhere (a jump), or that of p̃ itself exceeds ``excursion_z``
-    (median and 1.4826·MAD across members, the spread floored at ``floor``; vector p̃ is scored
-    per component); (c) ``jump_max`` is given and |Δp̃| exceeds it anywhere.
+
+def _detect_outliers(
+    p_tilde: np.ndarray,
+    *,
+    z_max: float,
+    excursion_z: float,
+    floor: float,
+    jump_max: float | None,
+    unplaced: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """P5 outlier realizations, each reason naming the rule that excluded it and where.
+
+    A member is excluded when (a) some FP could not be placed — rule ``not placed``, saying
+    whether nothing crossed C2 or only crossings against the reference gradient's orientation
+    did (``unplaced``, :data:`UNPLACED_CODES`); (b) with M ≥ 3, the robust z-score of its step
+    Δp̃(t) = p̃(t+1) − p̃(t) against the other members at the same step and site exceeds
+    ``z_max`` anywhere (rule ``jump``), or that of p̃ itself exceeds ``excursion_z`` (rule
+    ``excursion``) (median and 1.4826·MAD across members, the spread floored at ``floor``;
+    vector p̃ is scored per component); (c) ``jump_max`` is given and |Δp̃| exceeds it
+    anywhere (rule ``jump_max``). Each reason gives the step and site of the worst case.
     """
     M = p_tilde.shape[0]
     axes = tuple(range(1, p_tilde.ndim))
-    missing = np.any(~np.isfinite(p_tilde), axis=axes)
+    missing_pts = ~np.isfinite(p_tilde)
+    if missing_pts.ndim == 4:
+        missing_pts = missing_pts.any(axis=-1)
+    missing = np.any(missing_pts, axis=(1, 2))
     z = np.zeros(M)
     zj = np.zeros(M)
+    zp = zs = None
     steps = np.diff(p_tilde, axis=1)
     if M >= 3:
         with np.errstate(invalid="ignore"), _quiet_nan_warnings():
@@ -1552,6 +1659,7 @@ def _detect_outliers(
                     np.where(np.isfinite(zs), zs, -np.inf).reshape(M, -1), axis=1, initial=0.0
                 )
     jump = np.zeros(M, dtype=bool)
+    mag = None
     if jump_max is not None and steps.shape[1] > 0:
         mag = np.abs(steps) if steps.ndim == 3 else np.linalg.norm(steps, axis=-1)
         jump = np.any(np.nan_to_num(mag, nan=0.0) > jump_max, axis=tuple(range(1, mag.ndim)))
@@ -1559,13 +1667,18 @@ def _detect_outliers(
     for i in range(M):
         r = []
         if missing[i]:
-            r.append("FP not placed")
-        if z[i] > excursion_z:
-            r.append(f"p̃ z={z[i]:.3g}>{excursion_z:g}")
-        if zj[i] > z_max:
-            r.append(f"Δp̃ z={zj[i]:.3g}>{z_max:g}")
-        if jump[i]:
-            r.append(f"jump>{jump_max:g}")
+            t, j = np.argwhere(missing_pts[i])[0]
+            code = int(unplaced[i, t, j]) if unplaced is not None else 1
+            why = UNPLACED_CODES.get(code if code else 1, UNPLACED_CODES[1])
+            n_miss = int(missing_pts[i].sum())
+            r.append(f"not placed: {why} (first at step {int(t)}, site {int(j)}; "
+                     f"{n_miss} FP{'s' if n_miss != 1 else ''})")
+        if z[i] > excursion_z and zp is not None:
+            r.append(f"excursion: p̃ z={z[i]:.3g}>{excursion_z:g} ({_where(zp, i)})")
+        if zj[i] > z_max and zs is not None:
+            r.append(f"jump: Δp̃ z={zj[i]:.3g}>{z_max:g} ({_where(zs, i)})")
+        if jump[i] and mag is not None:
+            r.append(f"jump_max: |Δp̃|>{jump_max:g} ({_where(mag, i)})")
         reasons.append("; ".join(r))
     excluded = np.array([bool(r) for r in reasons])
     return excluded, np.stack([z, zj], axis=-1), tuple(reasons)
@@ -1594,7 +1707,8 @@ def _run_projection(
     n_levels: int,
     level_step: float | None,
     progress: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    orientation: str = "reference",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     T, N = refs.G.shape
     offsets = _family_offsets(n_levels)
     if level_step is None:
@@ -1609,6 +1723,11 @@ def _run_projection(
     positions = np.full((n_members, T, N, 2), np.nan)
     n_cross = np.zeros((n_members, T, N), dtype=np.int64)
     widened = np.zeros((n_members, T, N), dtype=np.int64)
+    skipped = np.zeros((n_members, T, N), dtype=np.int64)
+    unplaced = np.zeros((n_members, T, N), dtype=np.int8)
+    # the orientation each crossing must have: ∂φ/∂s of the sign of ∂φ̄/∂s = ḡn·d at p̄ (+1 in
+    # constrained mode, where d = ḡn); 0 (no rule) where C2 runs nearly along the front
+    sign = np.ones((T, N)) if orientation == "reference" else np.zeros((T, N))
     if mode == "translation":
         if refs.centroid is None or not np.all(np.isfinite(refs.centroid)):
             raise ProjectionError(
@@ -1624,6 +1743,9 @@ def _run_projection(
             )
         direction = arm / arm_len[..., None]
         box = refs.region
+        if orientation == "reference":
+            dot = np.sum(direction * refs.g_n, axis=-1)
+            sign = np.where(np.abs(dot) > 0.2, np.sign(dot), 0.0)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -1641,7 +1763,7 @@ def _run_projection(
                 levels_t = refs.level + delta[t][:, None] * offsets[None, :]
                 if mode == "constrained":
                     for j in range(N):
-                        s, nc, w = _project_point(
+                        s, nc, w, sk, un = _project_point(
                             grid,
                             f,
                             refs.p_bar[t, j],
@@ -1649,10 +1771,13 @@ def _run_projection(
                             levels_t[j],
                             window,
                             max_window,
+                            sign[t, j],
                         )
                         p_tilde[i, t, j] = s
                         n_cross[i, t, j] = nc
                         widened[i, t, j] = w
+                        skipped[i, t, j] = sk
+                        unplaced[i, t, j] = un
                     positions[i, t] = refs.p_bar[t] + p_tilde[i, t][:, None] * refs.g_n[t]
                 else:
                     c = _feature_centroid(
@@ -1660,11 +1785,14 @@ def _run_projection(
                     )
                     for j in range(N):
                         p0 = c + arm[t, j]
-                        s, nc, w = _project_point(
-                            grid, f, p0, direction[t, j], levels_t[j], window, max_window
+                        s, nc, w, sk, un = _project_point(
+                            grid, f, p0, direction[t, j], levels_t[j], window, max_window,
+                            sign[t, j],
                         )
                         n_cross[i, t, j] = nc
                         widened[i, t, j] = w
+                        skipped[i, t, j] = sk
+                        unplaced[i, t, j] = un
                         pos = p0 + s * direction[t, j]
                         positions[i, t, j] = pos
                         p_tilde[i, t, j] = pos - refs.p_bar[t, j]
@@ -1673,7 +1801,7 @@ def _run_projection(
     finally:
         if bar is not None:
             bar.close()
-    return p_tilde, positions, n_cross, widened
+    return p_tilde, positions, n_cross, widened, skipped, unplaced
 
 
 def _projection_settings(
@@ -1685,7 +1813,10 @@ def _projection_settings(
     excursion_z: float,
     sigma_floor: float | None,
     jump_max: float | None,
+    orientation: str = "reference",
 ) -> dict[str, Any]:
+    if orientation not in ("reference", "any"):
+        raise ProjectionError(f"orientation={orientation!r} must be 'reference' or 'any'")
     if int(window) != window or window < 1:
         raise ProjectionError(f"window={window} must be a positive integer number of grid cells")
     if not outlier_z > 0 or not excursion_z > 0:
@@ -1705,6 +1836,7 @@ def _projection_settings(
         "excursion_z": float(excursion_z),
         "sigma_floor": float(floor),
         "jump_max": jump_max,
+        "orientation": orientation,
     }
 
 
@@ -1721,6 +1853,7 @@ def project(
     excursion_z: float = DEFAULT_EXCURSION_Z,
     sigma_floor: float | None = None,
     jump_max: float | None = None,
+    orientation: Orientation = "reference",
     progress: bool = False,
     **kwargs: Any,
 ) -> Projection:
@@ -1810,13 +1943,14 @@ def project(
             f"ensemble has {phi.sizes['time']} steps but the references have {references.n_steps}"
         )
     settings = _projection_settings(
-        grid, window, n_levels, level_step, outlier_z, excursion_z, sigma_floor, jump_max
+        grid, window, n_levels, level_step, outlier_z, excursion_z, sigma_floor, jump_max,
+        orientation,
     )
 
     def block(i: int) -> np.ndarray:
         return np.asarray(phi.isel(member=int(idx[i])).values)
 
-    p_tilde, positions, n_cross, widened = _run_projection(
+    p_tilde, positions, n_cross, widened, skipped, unplaced = _run_projection(
         block,
         idx.size,
         grid,
@@ -1826,6 +1960,7 @@ def project(
         n_levels=n_levels,
         level_step=level_step,
         progress=progress,
+        orientation=orientation,
     )
     excluded, z, reasons = _detect_outliers(
         p_tilde,
@@ -1833,6 +1968,7 @@ def project(
         excursion_z=settings["excursion_z"],
         floor=settings["sigma_floor"],
         jump_max=jump_max,
+        unplaced=unplaced,
     )
     return Projection(
         references=references,
@@ -1845,6 +1981,8 @@ def project(
         reasons=reasons,
         n_crossing=n_cross,
         widened=widened,
+        skipped=skipped,
+        unplaced=unplaced,
         settings=settings,
     )
 
@@ -1859,6 +1997,7 @@ def project_instance(
     n_levels: int = DEFAULT_N_LEVELS,
     level_step: float | None = None,
     jump_max: float | None = None,
+    orientation: Orientation = "reference",
     **kwargs: Any,
 ) -> Projection:
     """Ground-truth FPs of one held-out instance φ_o by the same omniscient projector (§2.3).
@@ -1905,10 +2044,11 @@ def project_instance(
             f" {references.n_steps}"
         )
     settings = _projection_settings(
-        grid, window, n_levels, level_step, DEFAULT_OUTLIER_Z, DEFAULT_EXCURSION_Z, None, jump_max
+        grid, window, n_levels, level_step, DEFAULT_OUTLIER_Z, DEFAULT_EXCURSION_Z, None, jump_max,
+        orientation,
     )
     values = np.asarray(fa.values)
-    p_tilde, positions, n_cross, widened = _run_projection(
+    p_tilde, positions, n_cross, widened, skipped, unplaced = _run_projection(
         lambda i: values,
         1,
         grid,
@@ -1918,9 +2058,11 @@ def project_instance(
         n_levels=n_levels,
         level_step=level_step,
         progress=False,
+        orientation=orientation,
     )
     excluded, z, reasons = _detect_outliers(
-        p_tilde, z_max=math.inf, excursion_z=math.inf, floor=0.0, jump_max=jump_max
+        p_tilde, z_max=math.inf, excursion_z=math.inf, floor=0.0, jump_max=jump_max,
+        unplaced=unplaced,
     )
     return Projection(
         references=references,
@@ -1933,6 +2075,8 @@ def project_instance(
         reasons=reasons,
         n_crossing=n_cross,
         widened=widened,
+        skipped=skipped,
+        unplaced=unplaced,
         settings=settings,
     )
 
@@ -1971,8 +2115,14 @@ def constraint_report(
       (site) the angle between ḡn(t+1) and ḡn(t) [rad per step], ``p4_G_rel_change_max`` (site)
       |ΔG|/G per step, and ``p4_ratio`` (site) = mean |Δp̄| / mean |Δp̃| (≪ 1 when the reference
       moves slowly relative to the perturbations the vehicles must follow).
-    * P5 ``p5_excluded`` (member), ``p5_z`` (member), ``p5_excluded_fraction``,
-      ``p5_missing_fraction`` (FPs that could not be placed).
+    * P5 ``p5_excluded`` (member), ``p5_z`` (member), ``p5_reason`` (member: the rule that
+      excluded it and where), ``p5_excluded_fraction``, ``p5_missing_fraction`` (FPs that could
+      not be placed), ``p5_skipped_fraction`` (site): fraction of the kept instance FPs at which
+      a nearer crossing of C2 against the reference gradient's orientation was skipped (another
+      front, e.g. a meander's far flank).
+    * Amplitude ``amplitude_rms`` (site): RMS of p̃ over the kept members and steps, in length
+      units and ``amplitude_rms_cells`` (site) in grid cells h (the size of the perturbations the
+      vehicles follow, §5.2).
     * P6 ``p6_corr`` (site, site_b): correlation coefficients of p̃ pooled over the kept members
       and steps (np.corrcoef of the (M·T, N) samples); ``p6_corr_member`` (member, site, site_b)
       per realization over time, as in the paper's Figs. 3b, 5b, 8b. In translation mode the
@@ -2133,6 +2283,16 @@ def constraint_report(
                 corr_m[i] = np.atleast_2d(np.corrcoef(yi, rowvar=False))
 
     site_out = np.arange(P)
+    pk = projection.p_tilde[keep]
+    pk2 = pk**2 if pk.ndim == 3 else np.sum(pk**2, axis=-1)
+    with _quiet_nan_warnings():
+        amp = np.sqrt(np.nanmean(pk2, axis=(0, 1))) if pk2.size else np.full(N, np.nan)
+        skipped = (
+            np.nanmean(np.where(np.isfinite(pk2), projection.skipped[keep] > 0, np.nan),
+                       axis=(0, 1))
+            if projection.skipped is not None and pk2.size
+            else np.full(N, np.nan)
+        )
     ds = xr.Dataset(
         {
             "p1_fraction": ("site", p1),
@@ -2168,6 +2328,9 @@ def constraint_report(
             ),
             "p5_excluded_fraction": ((), projection.excluded_fraction),
             "p5_missing_fraction": ((), float(np.mean(projection.missing))),
+            "p5_skipped_fraction": ("site", skipped),
+            "amplitude_rms": ("site", amp),
+            "amplitude_rms_cells": ("site", amp / grid.h),
             "p6_corr": (("output", "output_b"), corr),
             "p6_corr_member": (("member", "output", "output_b"), corr_m),
         },
@@ -2191,6 +2354,7 @@ def constraint_report(
             "n_kept": int((~projection.excluded).sum()),
             "statistics_over": over,
             "length_units": refs.length_units,
+            "grid_h": float(grid.h),
             "derived": json.dumps(derived),
         },
     )
@@ -2228,6 +2392,12 @@ def format_report(report: xr.Dataset) -> str:
         ("P4  max |ΔG|/G per step", report["p4_G_rel_change_max"].values, "num", "max"),
         ("P4  |Δp̄| / |Δp̃|", report["p4_ratio"].values, "num", "mean"),
     ]
+    if "amplitude_rms" in report:
+        rows.append(("RMS p̃", report["amplitude_rms"].values, "num", "mean"))
+        rows.append(("RMS p̃ [grid cells]", report["amplitude_rms_cells"].values, "num", "mean"))
+    if "p5_skipped_fraction" in report:
+        rows.append(("P5  crossing against ḡ skipped", report["p5_skipped_fraction"].values,
+                     "pct", "mean"))
     corr = report["p6_corr"].values
     if a.get("mode") == "constrained" and corr.shape[0] == N and N > 1:
         nb = np.array([corr[j, j + 1] for j in range(N - 1)] + [np.nan])

@@ -97,10 +97,16 @@ import xarray as xr
 
 from pursuit_replay.errors import EnsembleError
 
+from ..threads import single_threaded_blas
 from . import cache as _cache
 from .base import make_ensemble
 
 __all__ = [
+    "Regime",
+    "REGIMES",
+    "MUNK_WIDTH",
+    "HOPF_INERTIAL_WIDTH",
+    "TILT_START_INERTIAL_WIDTH",
     "GyreParameters",
     "PoissonSolver",
     "arakawa_jacobian",
@@ -111,6 +117,12 @@ __all__ = [
     "integrate",
     "SteadyState",
     "steady_state",
+    "steady_residual",
+    "steady_jacobian",
+    "newton_steady_state",
+    "tilted_steady_state",
+    "LinearStability",
+    "linear_stability",
     "smooth_perturbations",
     "wind_shapes",
     "red_wind_coefficients",
@@ -119,6 +131,23 @@ __all__ = [
 ]
 
 FloatName = Literal["float32", "float64"]
+
+Regime = Literal["hopf", "stochastic-wind"]
+"""``"hopf"``: members start near the tilted steady state just past its Hopf bifurcation (the
+default, the paper's onset of instability). ``"stochastic-wind"``: members start from the
+spun-up symmetric state below the pitchfork and are driven by red wind noise."""
+
+#: Munk width (Ro/Re)^(1/3) of both regimes, and the inertial width √Ro of the Hopf regime.
+MUNK_WIDTH: Final[float] = 0.04
+HOPF_INERTIAL_WIDTH: Final[float] = 0.0395
+
+#: Defaults of each regime (every one can be overridden by its keyword).
+REGIMES: Final[dict[str, dict[str, Any]]] = {
+    "hopf": dict(rossby=HOPF_INERTIAL_WIDTH**2, reynolds=HOPF_INERTIAL_WIDTH**2 / MUNK_WIDTH**3,
+                 perturbation=0.02, wind_noise=0.0, burn_in=10),
+    "stochastic-wind": dict(rossby=1.0e-3, reynolds=16.0, perturbation=1e-4, wind_noise=0.03,
+                            burn_in=50),
+}
 
 #: Suggested region of interest for the reference front (the inter-gyre jet), basin units.
 DEFAULT_REGION: Final[tuple[float, float, float, float]] = (0.05, 0.5, 0.75, 1.25)
@@ -903,6 +932,386 @@ def steady_state(
 
 
 # ------------------------------------------------------------------------------------------
+# The tilted steady branch: Newton continuation, linear stability (the Hopf bifurcation)
+# ------------------------------------------------------------------------------------------
+
+
+def _pad(a: np.ndarray, params: GyreParameters) -> np.ndarray:
+    out = np.zeros(params.padded_shape)
+    out[1:-1, 1:-1] = np.asarray(a, float).reshape(params.interior_shape)
+    return out
+
+
+def _interior(psi: np.ndarray, params: GyreParameters) -> np.ndarray:
+    """Flattened interior values of an interior or padded grid field."""
+    psi = np.asarray(psi, float)
+    if psi.shape == params.padded_shape:
+        psi = psi[1:-1, 1:-1]
+    return psi.reshape(-1)
+
+
+def _probe_sparse(op: Callable[[np.ndarray], np.ndarray], shape: tuple[int, int],
+                  radius: int) -> Any:
+    """The sparse matrix of a linear stencil operator on ``shape`` grids, by coloured probing.
+
+    ``op`` maps an interior field ``(ny, nx)`` to one; its output at a point depends only on
+    inputs within ``radius`` points in each direction. Points are coloured by
+    ``(i mod w, j mod w)``, ``w = 2·radius + 1``: each window holds one point of each colour, so
+    ``w²`` applications of ``op`` to the colour indicators give every entry exactly.
+    """
+    ny, nx = shape
+    w = 2 * int(radius) + 1
+    I, J = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+    colour = (I % w) * w + (J % w)
+    out = np.stack([np.asarray(op((colour == c).astype(float)), float) for c in range(w * w)])
+    rows, cols, vals = [], [], []
+    p = I * nx + J
+    for di in range(-radius, radius + 1):
+        for dj in range(-radius, radius + 1):
+            qi, qj = I + di, J + dj
+            ok = (qi >= 0) & (qi < ny) & (qj >= 0) & (qj < nx)
+            v = out[((qi % w) * w + (qj % w))[ok], I[ok], J[ok]]
+            nz = v != 0
+            rows.append(p[ok][nz])
+            cols.append((qi * nx + qj)[ok][nz])
+            vals.append(v[nz])
+    n = ny * nx
+    return scipy.sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+
+
+def steady_residual(params: GyreParameters, psi: np.ndarray) -> np.ndarray:
+    """The time stepper's tendency ``∂ζ/∂t`` at ``ζ = Δ_h ψ`` (interior points, flattened).
+
+    ``R(ψ) = −J(ψ, Δ_hψ) − β D_x ψ + F − r Δ_hψ + ν Δ_h Δ_h ψ`` with the stepper's operators
+    (Arakawa's Jacobian, centred ``D_x``, 5-point ``Δ_h`` with ψ = ζ = 0 on the walls); a
+    steady state is a root.
+    """
+    lap, dx_op = _sparse_operators(params)
+    psi = _interior(psi, params)
+    z = lap @ psi
+    J = arakawa_jacobian(_pad(psi, params), _pad(z, params), params.dx)[1:-1, 1:-1].ravel()
+    F = params.forcing()[1:-1, 1:-1].ravel()
+    return -J - params.beta * (dx_op @ psi) + F + params.nu * (lap @ z) - params.friction * z
+
+
+def steady_jacobian(params: GyreParameters, psi: np.ndarray) -> Any:
+    """The exact Jacobian ``∂R/∂ψ`` of :func:`steady_residual` at ψ, as a sparse matrix.
+
+    Arakawa's Jacobian is bilinear, so
+    ``∂R/∂ψ · δψ = −J(δψ, ζ) − J(ψ, Δ_h δψ) − β D_x δψ − r Δ_h δψ + ν Δ_h² δψ`` (ζ = Δ_h ψ);
+    the two Jacobian terms are 9-point stencils, assembled by coloured probing.
+    The linearised time stepper is ``Δ_h δψ_t = (∂R/∂ψ) δψ``.
+    """
+    lap, dx_op = _sparse_operators(params)
+    psi = _interior(psi, params)
+    Z = _pad(lap @ psi, params)
+    Ps = _pad(psi, params)
+    shape = params.interior_shape
+    J1 = _probe_sparse(lambda a: arakawa_jacobian(_pad(a, params), Z, params.dx)[1:-1, 1:-1],
+                       shape, 1)
+    J2 = _probe_sparse(lambda b: arakawa_jacobian(Ps, _pad(b, params), params.dx)[1:-1, 1:-1],
+                       shape, 1)
+    A = -J1 - J2 @ lap - params.beta * dx_op + params.nu * (lap @ lap) - params.friction * lap
+    return A.tocsc()
+
+
+class _BandedLU:
+    """LU factors of a sparse banded matrix (LAPACK ``?gbtrf`` / ``?gbtrs``, partial pivoting).
+
+    In row-major order the 5×5 stencil of :func:`steady_jacobian` has bandwidth ``nx + 2``
+    (plus the Jacobian's diagonal neighbours): the n = 64 system (8001 unknowns, half-bandwidth
+    127) factorises in ~0.2 s on one BLAS thread, against ~0.7 s for SuperLU in the natural
+    order and ~15 s with its fill-reducing COLAMD order. Callers run it on one BLAS thread
+    (a multithreaded band LU on a busy machine took 4–17 s).
+    """
+
+    def __init__(self, A: Any) -> None:
+        import scipy.linalg.lapack as lapack
+
+        A = scipy.sparse.coo_matrix(A)
+        n = A.shape[0]
+        offs = A.col.astype(np.int64) - A.row.astype(np.int64)
+        kl = int(max(0, -offs.min())) if offs.size else 0
+        ku = int(max(0, offs.max())) if offs.size else 0
+        complex_ = np.iscomplexobj(A.data)
+        ab = np.zeros((2 * kl + ku + 1, n), complex if complex_ else float)
+        ab[kl + ku + A.row - A.col, A.col] = A.data  # LAPACK band storage (with kl spare rows)
+        prefix = "z" if complex_ else "d"
+        trf = getattr(lapack, f"{prefix}gbtrf")
+        self._trs = getattr(lapack, f"{prefix}gbtrs")
+        self.lu, self.piv, info = trf(ab, kl, ku)
+        if info != 0:
+            raise EnsembleError(f"the linearised double gyre is singular (LAPACK gbtrf info={info})")
+        self.kl, self.ku = kl, ku
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        x, info = self._trs(self.lu, self.kl, self.ku, b, self.piv)
+        if info != 0:  # pragma: no cover - gbtrs only fails on bad arguments
+            raise EnsembleError(f"banded solve failed (LAPACK gbtrs info={info})")
+        return x
+
+
+def _lu(A: Any) -> _BandedLU:
+    return _BandedLU(A)
+
+
+@single_threaded_blas
+def newton_steady_state(
+    params: GyreParameters,
+    psi0: np.ndarray,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 25,
+) -> SteadyState:
+    """A steady state of the discrete double gyre by Newton's method from ``psi0``.
+
+    Each iteration solves ``(∂R/∂ψ) δ = −R(ψ)`` (:func:`steady_jacobian`, sparse LU) and sets
+    ψ ← ψ + δ, until ``max|R| / max|F| < tol``. Newton converges quadratically from a guess
+    close to a root — on any branch, stable or not — which is what continuation needs.
+
+    Parameters
+    ----------
+    params : GyreParameters
+    psi0 : ndarray
+        Interior ``(ny, nx)`` or padded streamfunction guess.
+    tol, max_iter : keyword-only
+        Convergence threshold on the relative residual; iteration limit.
+
+    Raises
+    ------
+    EnsembleError
+        When Newton does not converge (the guess is too far from a steady state).
+    """
+    psi = _interior(psi0, params).copy()
+    fmax = max(float(np.max(np.abs(params.forcing()))), 1e-300)
+    res = math.inf
+    for k in range(int(max_iter) + 1):
+        R = steady_residual(params, psi)
+        res = float(np.max(np.abs(R))) / fmax
+        if not math.isfinite(res):
+            break
+        if res < tol:
+            lap, _ = _sparse_operators(params)
+            return SteadyState(psi=_pad(psi, params), zeta=_pad(lap @ psi, params),
+                               iterations=k, residual=res, params=params)
+        if k == max_iter:
+            break
+        psi -= _lu(steady_jacobian(params, psi)).solve(R)
+    raise EnsembleError(
+        f"Newton's method found no steady state of the double gyre (Ro = {params.rossby}, Re = "
+        f"{params.reynolds}): relative residual {res:.3g} after {max_iter} iterations; start "
+        "closer to the branch (smaller continuation steps)"
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class LinearStability:
+    """The least-damped eigenmodes of the double gyre linearised about a steady state.
+
+    Attributes
+    ----------
+    eigenvalues : ndarray (k,) complex
+        Eigenvalues λ of the linearised tendency (per unit time ``L/U``), in decreasing real
+        part; one of each complex-conjugate pair (Im λ ≥ 0).
+    modes : ndarray (k, ny + 2, nx + 2) complex
+        Their vorticity eigenvectors (walls included, unit RMS).
+    params : GyreParameters
+    """
+
+    eigenvalues: np.ndarray
+    modes: np.ndarray
+    params: GyreParameters
+
+    @property
+    def growth_rate(self) -> float:
+        """Re λ of the leading mode (> 0: unstable)."""
+        return float(self.eigenvalues[0].real)
+
+    @property
+    def frequency(self) -> float:
+        """|Im λ| of the leading mode (angular, per unit time)."""
+        return float(abs(self.eigenvalues[0].imag))
+
+    @property
+    def period(self) -> float:
+        """2π / |Im λ| of the leading mode (``inf`` for a real mode)."""
+        return 2 * math.pi / self.frequency if self.frequency > 0 else math.inf
+
+    def period_outputs(self, dt_out: float) -> float:
+        """The leading mode's period in output steps of ``dt_out``."""
+        return self.period / float(dt_out)
+
+
+@single_threaded_blas
+def linear_stability(
+    params: GyreParameters,
+    state: SteadyState,
+    *,
+    k: int = 6,
+    shift: complex = 0.5 + 14.0j,
+) -> LinearStability:
+    """Eigenvalues of the linearised double gyre nearest ``shift``, by shift-invert Arnoldi.
+
+    With ``A = ∂R/∂ψ`` (:func:`steady_jacobian`) and ``B = Δ_h``, small perturbations obey
+    ``B δψ_t = A δψ``, so the modes ``δψ e^{λt}`` solve the generalised problem ``A v = λ B v``.
+    ARPACK (``scipy.sparse.linalg.eigs``) runs on ``(A − σB)⁻¹ B`` (one sparse LU), whose
+    largest eigenvalues ``μ = 1/(λ − σ)`` are the λ nearest σ. The default σ sits near the
+    oscillatory (Hopf) mode of the tilted branch, period ≈ 0.44 (ω ≈ 14).
+
+    Parameters
+    ----------
+    params : GyreParameters
+    state : SteadyState
+        The steady state (e.g. from :func:`tilted_steady_state`).
+    k : int, keyword-only
+        Eigenvalues computed (conjugates are merged, so fewer may be returned).
+    shift : complex, keyword-only
+        σ.
+
+    References
+    ----------
+    R. B. Lehoucq, D. C. Sorensen and C. Yang, *ARPACK Users' Guide*, SIAM, 1998, §3.2
+    (shift-invert spectral transformation).
+    """
+    A = steady_jacobian(params, state.psi)
+    lap, _ = _sparse_operators(params)
+    sigma = complex(shift)
+    lu = _lu((A - sigma * lap).astype(complex))
+    n = A.shape[0]
+    op = scipy.sparse.linalg.LinearOperator(
+        (n, n), matvec=lambda v: lu.solve(lap @ np.asarray(v, complex)), dtype=complex
+    )
+    mu, V = scipy.sparse.linalg.eigs(op, k=int(k), which="LM", ncv=max(2 * int(k) + 1, 30),
+                                     v0=np.ones(n, complex) / math.sqrt(n))
+    lam = sigma + 1.0 / mu
+    Z = lap @ V  # vorticity of each mode
+    keep: list[int] = []
+    for i in np.argsort(-lam.real):
+        if any(abs(lam[i] - np.conj(lam[j])) < 1e-6 * max(1.0, abs(lam[i])) for j in keep):
+            continue
+        keep.append(int(i))
+    modes = []
+    vals = []
+    for i in keep:
+        v = Z[:, i]
+        if lam[i].imag < 0:
+            lam[i], v = np.conj(lam[i]), np.conj(v)
+        v = v / np.sqrt(np.mean(np.abs(v) ** 2))
+        m = np.zeros(params.padded_shape, complex)
+        m[1:-1, 1:-1] = v.reshape(params.interior_shape)
+        modes.append(m)
+        vals.append(lam[i])
+    return LinearStability(eigenvalues=np.asarray(vals), modes=np.stack(modes), params=params)
+
+
+def _with_inertial_width(params: GyreParameters, delta_i: float) -> GyreParameters:
+    """Parameters with inertial width ``δ_I`` and the same Munk width (Ro = δ_I², Re = Ro/δ_M³)."""
+    ro = float(delta_i) ** 2
+    return GyreParameters(n=params.n, rossby=ro, reynolds=ro / params.munk_width**3,
+                          friction=params.friction, wind=params.wind)
+
+
+#: Inertial width at which the continuation starts from a relaxed (time-integrated) tilted
+#: state: past the pitchfork (δ_I ≈ 0.033) and below the Hopf point (δ_I ≈ 0.0386), where the
+#: tilted branch is stable and time stepping converges to it.
+TILT_START_INERTIAL_WIDTH: Final[float] = 0.037
+#: Largest continuation step in δ_I.
+TILT_STEP: Final[float] = 0.0005
+
+
+def _tilt_key(params: GyreParameters, start: float, step: float, relax: float, push: float,
+              branch: int) -> dict[str, Any]:
+    return {**params.as_dict(), "start_inertial_width": float(start), "step": float(step),
+            "relax_time": float(relax), "push_amplitude": float(push), "branch": int(branch),
+            "solver": _SOLVER_VERSION}
+
+
+def tilted_steady_state(
+    params: GyreParameters,
+    *,
+    start_inertial_width: float = TILT_START_INERTIAL_WIDTH,
+    step: float = TILT_STEP,
+    relax_time: float = 1.0,
+    push_amplitude: float = 0.05,
+    branch: Literal[1, -1] = 1,
+    cache: bool = True,
+    progress: bool = False,
+) -> SteadyState:
+    """The steady state on the tilted (symmetry-broken) branch, by relaxation and continuation.
+
+    1. At ``δ_I = start_inertial_width`` (same Munk width and grid as ``params``) the
+       symmetric steady state is found by Newton from the linear (Munk) solution; it is unstable
+       there (a real, jet-shifting mode). Pushed by the mirror-symmetric vorticity anomaly
+       ``branch · push_amplitude · max|ζ| · sin(πx) sin(πy/2)`` and integrated for
+       ``relax_time`` (the time stepper, float64), the flow approaches the stable tilted branch
+       and Newton converges to it.
+    2. Natural-parameter continuation in ``δ_I`` (``Ro = δ_I²``, ``Re = Ro/δ_M³``) in steps
+       of at most ``step`` to the target ``params``, Newton at each (the previous solution is
+       the guess). Past the Hopf point the branch is unstable and only Newton can follow it.
+
+    ``branch = −1`` gives the mirror image ``ζ(x, y) ↦ −ζ(x, 2 − y)``. The result is cached
+    (``double-gyre-tilted``, keyed by every parameter here).
+
+    Raises
+    ------
+    EnsembleError
+        When a Newton solve fails (step too large for the branch's curvature).
+    """
+    if branch not in (1, -1):
+        raise EnsembleError(f"branch = {branch!r}; use 1 or -1")
+    if not (0 < step and math.isfinite(step) and relax_time > 0):
+        raise EnsembleError(f"step = {step} and relax_time = {relax_time} must be positive")
+    key = _tilt_key(params, start_inertial_width, step, relax_time, push_amplitude, branch)
+    if cache:
+        hit = _cache.load_cached("double-gyre-tilted", key)
+        if hit is not None:
+            psi = np.asarray(hit["psi"].values, float)
+            return SteadyState(psi=psi, zeta=np.asarray(hit["zeta"].values, float),
+                               iterations=int(hit.attrs.get("iterations", 0)),
+                               residual=float(hit.attrs.get("residual", 0.0)), params=params)
+    t0 = _time.perf_counter()
+    p0 = _with_inertial_width(params, start_inertial_width)
+    lap, dx_op = _sparse_operators(p0)
+    linear = _lu(p0.nu * (lap @ lap) - p0.friction * lap - p0.beta * dx_op).solve(
+        -p0.forcing()[1:-1, 1:-1].ravel())
+    sym = newton_steady_state(p0, linear)
+    x, y = p0.grid()
+    push = np.sin(np.pi * y / 2.0)[:, None] * np.sin(np.pi * x)[None, :]
+    z0 = sym.zeta + branch * push_amplitude * float(np.max(np.abs(sym.zeta))) * push
+    dt_relax = 0.05
+    n_out = max(1, int(math.ceil(relax_time / dt_relax)))
+    z = integrate(p0, z0, steps=n_out + 1, dt_out=relax_time / n_out, keep="last")
+    ny, nx = p0.interior_shape
+    psi = PoissonSolver(nx, ny, p0.dx).solve(z[1:-1, 1:-1])
+    state = newton_steady_state(p0, psi)
+    d_from, d_to = float(start_inertial_width), params.inertial_width
+    n_steps = max(1, int(math.ceil(abs(d_to - d_from) / float(step) - 1e-9)))
+    iterations = state.iterations
+    previous: np.ndarray | None = None
+    for d in np.linspace(d_from, d_to, n_steps + 1)[1:]:
+        p = params if d == d_to else _with_inertial_width(params, float(d))
+        # secant predictor along the branch (equal steps): ψ_{k+1} ≈ 2 ψ_k − ψ_{k−1}
+        guess = state.psi if previous is None else 2.0 * state.psi - previous
+        previous = state.psi
+        state = newton_steady_state(p, guess)
+        iterations += state.iterations
+    state = SteadyState(psi=state.psi, zeta=state.zeta, iterations=iterations,
+                        residual=state.residual, params=params)
+    if cache:
+        xg, yg = params.grid()
+        ds = xr.Dataset(
+            {"zeta": (("y", "x"), state.zeta), "psi": (("y", "x"), state.psi)},
+            coords={"y": yg, "x": xg},
+            attrs={"seconds": _time.perf_counter() - t0, "iterations": iterations,
+                   "residual": state.residual},
+        )
+        _cache.store_cached("double-gyre-tilted", key, ds, compress=False)
+    return state
+
+
+# ------------------------------------------------------------------------------------------
 # The ensemble
 # ------------------------------------------------------------------------------------------
 
@@ -986,18 +1395,19 @@ def double_gyre(
     steps: int = 176,
     seed: int | np.random.Generator = 0,
     *,
+    regime: Regime = "hopf",
     n: int = 64,
-    rossby: float = 1.0e-3,
-    reynolds: float = 16.0,
+    rossby: float | None = None,
+    reynolds: float | None = None,
     friction: float = 0.0,
     spinup: float = 2.5,
     dt_out: float = 0.02,
-    perturbation: float = 1e-4,
+    perturbation: float | None = None,
     wind_spread: float = 0.0,
-    wind_noise: float = 0.03,
+    wind_noise: float | None = None,
     wind_memory: float = 0.15,
     wind_modes: int = 3,
-    burn_in: int = 50,
+    burn_in: int | None = None,
     length_scale_km: float | None = 1000.0,
     dtype: FloatName = "float32",
     block: int = 5,
@@ -1060,6 +1470,14 @@ def double_gyre(
         points (``x ∈ [d, 1 − d]``, ``y ∈ [d, 2 − d]``), level Φ = 0, ``region`` around the
         inter-gyre jet, the model parameters in the attributes.
     """
+    if regime not in REGIMES:
+        raise EnsembleError(f"regime = {regime!r}; use one of {', '.join(REGIMES)}")
+    dflt = REGIMES[regime]
+    rossby = float(dflt["rossby"] if rossby is None else rossby)
+    reynolds = float(dflt["reynolds"] if reynolds is None else reynolds)
+    perturbation = float(dflt["perturbation"] if perturbation is None else perturbation)
+    wind_noise = float(dflt["wind_noise"] if wind_noise is None else wind_noise)
+    burn_in = int(dflt["burn_in"] if burn_in is None else burn_in)
     members, steps, block = int(members), int(steps), int(block)
     n_blocks = -(-members // max(block, 1))
     workers = min(os.cpu_count() or 1, n_blocks) if workers is None else int(workers)
@@ -1087,7 +1505,7 @@ def double_gyre(
         raise EnsembleError(f"cache = {cache!r}; use True, False or 'spin-up'")
     use_cache = cache is True and not isinstance(seed, np.random.Generator)
     key = _ensemble_key(
-        **params.as_dict(), members=members, steps=steps,
+        **params.as_dict(), regime=regime, members=members, steps=steps,
         seed=None if isinstance(seed, np.random.Generator) else int(seed),
         spinup=float(spinup), dt_out=float(dt_out), perturbation=float(perturbation),
         wind_spread=float(wind_spread), wind_noise=float(wind_noise),
@@ -1100,9 +1518,15 @@ def double_gyre(
             hit.attrs["from_cache"] = 1
             return _in_km(hit, length_scale_km)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    spin = spin_up(params, duration=spinup, cfl=cfl, cache=bool(cache), progress=progress)
+    tilt: SteadyState | None = None
+    spin: SpinUp | None = None
+    if regime == "hopf":
+        tilt = tilted_steady_state(params, cache=bool(cache), progress=progress)
+        base = tilt.zeta
+    else:
+        spin = spin_up(params, duration=spinup, cfl=cfl, cache=bool(cache), progress=progress)
+        base = spin.zeta
     t_start = _time.perf_counter()
-    base = spin.zeta
     rms = float(np.sqrt(np.mean(base[1:-1, 1:-1] ** 2)))
     children = rng.spawn(members)  # member i's draws do not depend on the ensemble size
     dz = smooth_perturbations(params, children) * (perturbation * rms)
@@ -1173,8 +1597,11 @@ def double_gyre(
             "friction": float(params.friction),
             "munk_width": params.munk_width,
             "inertial_width": params.inertial_width,
-            "spinup_time": float(spinup),
-            "spinup_asymmetry": spin.asymmetry,
+            "regime": regime,
+            "initial_state": "tilted steady state (Newton continuation)" if tilt is not None
+            else f"spin-up from rest to t = {float(spinup):g}",
+            "initial_asymmetry": _asymmetry(base),
+            "initial_state_residual": float(tilt.residual) if tilt is not None else float("nan"),
             "perturbation": float(perturbation),
             "wind_spread": float(wind_spread),
             "wind_noise": float(wind_noise),
@@ -1186,7 +1613,7 @@ def double_gyre(
             "cfl": float(cfl),
             "mean_substeps_per_output": float(subs.mean()),
             "compute_seconds": float(seconds),
-            "spinup_seconds": float(spin.seconds),
+            "spinup_seconds": float(spin.seconds) if spin is not None else 0.0,
             "poisson_solves": int(sum(stats["poisson"])),
             "from_cache": 0,
         },
