@@ -1,6 +1,8 @@
 """Figures of the identification step (paper §5, Figs. 3–5, 7 and 8).
 
 * :func:`hankel_singular_values_figure` — Hankel singular values with the chosen order (Fig. 4);
+* :func:`hankel_weightings_figure` — the same data's Hankel singular values with CVA and PC
+  weighting side by side (the paper's Fig. 4 break at order two shows with PC weighting);
 * :func:`correlation_histograms_figure` — site-1-vs-others correlation coefficients, data above,
   identified-model simulations below (Figs. 3b, 5b, 8b);
 * :func:`traces_figure` — time series of two data instances, two coupled-model and two
@@ -16,7 +18,7 @@ global state), so it runs headless; PNGs are rendered by the Agg canvas.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "hankel_singular_values_figure",
+    "hankel_weightings_figure",
     "correlation_histograms_figure",
     "traces_figure",
     "c2_slices_figure",
@@ -81,6 +84,33 @@ def hankel_singular_values_figure(
     ax.set_ylabel("singular value")
     ax.set_xlim(0.3, s.size + 0.7)
     ax.set_title(title or f"Hankel singular values (order {order} in white)")
+    return fig
+
+
+def hankel_weightings_figure(
+    singular_values: Mapping[str, np.ndarray | Sequence[float]],
+    order: int,
+    *,
+    used: str | None = None,
+    title: str | None = None,
+) -> Figure:
+    """Hankel singular values of one dataset under several weightings, one panel each (Fig. 4).
+
+    ``singular_values`` maps a weighting name (``"cva"``, ``"pc"``, ``"upc"``) to its values;
+    the first ``order`` bars are white in every panel and the panel of the weighting the model
+    uses (``used``) says so. CVA values are canonical correlations (in [0, 1]); PC values are
+    those of the weighted block-Hankel covariance, on a log axis when they span decades, where a
+    dominant oscillator shows as a break after two values.
+    """
+    names = list(singular_values)
+    fig = _figure(4.2 * max(len(names), 1), 3.4)
+    axes = np.atleast_1d(fig.subplots(1, max(len(names), 1)))
+    for ax, name in zip(axes, names):
+        tag = " (the model's)" if used is not None and name == used else ""
+        hankel_singular_values_figure(singular_values[name], order, ax=ax,
+                                      title=f"{name.upper()} weighting{tag}")
+    if title:
+        fig.suptitle(title)
     return fig
 
 
@@ -235,12 +265,15 @@ def identification_figures(
     scalar_label: str | None = None,
     prefix: str = "",
     title: str | None = None,
+    hsv_weightings: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, Path]:
     """Write the identification figures of one dataset as PNGs into ``out_dir``.
 
     Files: ``{prefix}hankel_singular_values.png`` (Fig. 4), ``{prefix}correlations.png`` (Fig.
     3b, ``n_simulations`` model instances as in the paper's 50), ``{prefix}traces.png`` (Fig. 3a)
-    and, when ``slices`` is given, ``{prefix}c2_slices.png`` (Fig. 7). Simulations draw from
+    and, when ``slices`` is given, ``{prefix}c2_slices.png`` (Fig. 7); when ``hsv_weightings``
+    (weighting → Hankel singular values of the same data) is given,
+    ``{prefix}hankel_weightings.png`` (:func:`hankel_weightings_figure`). Simulations draw from
     ``rng`` only.
 
     Returns
@@ -265,6 +298,14 @@ def identification_figures(
         ),
         out / f"{prefix}hankel_singular_values.png",
     )
+    if hsv_weightings:
+        written["hankel_weightings"] = save_figure(
+            hankel_weightings_figure(
+                hsv_weightings, model.order, used=model.weighting,
+                title=f"{lead}Hankel singular values by weighting (order {model.order} in white)",
+            ),
+            out / f"{prefix}hankel_weightings.png",
+        )
     written["correlations"] = save_figure(
         correlation_histograms_figure(y, sims, title=f"{lead}correlation of site 1 with the others"),
         out / f"{prefix}correlations.png",

@@ -218,8 +218,9 @@ def test_parameters_are_checked() -> None:
         GyreParameters(n=48)
     with pytest.raises(EnsembleError, match="Munk layer"):
         GyreParameters(n=16, rossby=1e-4, reynolds=100.0)
-    # default regime: Munk width (Ro/Re)^(1/3) = (1e-3/16)^(1/3) ≈ 0.0397 (2.5 cells at n = 64),
-    # inertial width √Ro ≈ 0.0316, just below the pitchfork threshold δ_I ≈ 0.033
+    # GyreParameters' defaults (the "stochastic-wind" regime): Munk width (Ro/Re)^(1/3) =
+    # (1e-3/16)^(1/3) ≈ 0.0397 (2.5 cells at n = 64), inertial width √Ro ≈ 0.0316, just below
+    # the pitchfork threshold δ_I ≈ 0.033
     dflt = GyreParameters()
     assert dflt.munk_width == pytest.approx(0.04, rel=0.01)
     assert dflt.inertial_width == pytest.approx(math.sqrt(1e-3))
@@ -299,7 +300,8 @@ def test_spin_up_keeps_the_mirror_symmetry_and_is_cached(cache_env: str) -> None
 def test_members_diverge_just_past_the_first_instability(cache_env: str) -> None:
     # the deterministic pitchfork regime: δ_M = δ_I = 0.04, no wind noise, no burn-in
     ds = dg.double_gyre(members=3, steps=56, seed=3, n=32, rossby=1.6e-3, reynolds=25.0,
-                        wind_noise=0.0, burn_in=0, progress=False, workers=1)
+                        regime="stochastic-wind", wind_noise=0.0, burn_in=0, progress=False,
+                        workers=1)
     sp = _spread(ds)
     assert sp[55] > 10 * sp[15]
     assert np.all(np.diff(sp[20:56]) > 0)  # exponential phase: monotone growth
@@ -314,24 +316,26 @@ def test_below_the_threshold_members_converge(cache_env: str) -> None:
     # inertial width √Ro = 0.03 < ~0.033: the symmetric double gyre is stable
     ro = 9e-4
     ds = dg.double_gyre(members=3, steps=56, seed=3, n=32, rossby=ro, reynolds=ro / 0.04**3,
-                        wind_noise=0.0, burn_in=0, progress=False, workers=1)
+                        regime="stochastic-wind", wind_noise=0.0, burn_in=0, progress=False,
+                        workers=1)
     sp = _spread(ds)
     assert sp[55] < 0.2 * sp[15]
 
 
 def test_ensemble_results_do_not_depend_on_blocks_or_threads(cache_env: str) -> None:
     kw = dict(members=3, steps=4, seed=5, n=16, rossby=1e-3, reynolds=1.0, spinup=0.1,
-              progress=False, cache=False, dtype="float64")
+              progress=False, cache=False, dtype="float64", regime="stochastic-wind")
     a = dg.double_gyre(block=1, workers=1, **kw)
     b = dg.double_gyre(block=2, workers=2, **kw)
     c = dg.double_gyre(members=2, steps=4, seed=5, n=16, rossby=1e-3, reynolds=1.0, spinup=0.1,
-                       progress=False, cache=False, dtype="float64")
+                       progress=False, cache=False, dtype="float64", regime="stochastic-wind")
     np.testing.assert_allclose(a.phi.values, b.phi.values, rtol=0, atol=1e-12 * float(np.abs(a.phi).max()))
     np.testing.assert_allclose(a.phi.values[:2], c.phi.values, rtol=0, atol=1e-12 * float(np.abs(a.phi).max()))
 
 
 def test_ensemble_cache_round_trip(cache_env: str) -> None:
-    kw = dict(members=2, steps=3, seed=1, n=16, rossby=1e-3, reynolds=1.0, spinup=0.05, progress=False)
+    kw = dict(members=2, steps=3, seed=1, n=16, rossby=1e-3, reynolds=1.0, spinup=0.05,
+              progress=False, regime="stochastic-wind")
     a = dg.double_gyre(**kw)
     b = dg.double_gyre(**kw)
     assert a.attrs["from_cache"] == 0 and b.attrs["from_cache"] == 1
@@ -362,7 +366,7 @@ def test_positions_in_km_scale_every_length_and_nothing_else():
     from recorders.projector import project, reference_frontal_points
 
     kw = dict(members=3, steps=4, seed=1, n=32, burn_in=3, progress=False, cache=False,
-              workers=1)
+              workers=1, regime="stochastic-wind")
     nd = dg.double_gyre(length_scale_km=None, **kw)
     km = dg.double_gyre(length_scale_km=500.0, **kw)
     np.testing.assert_array_equal(km.phi.values, nd.phi.values)
@@ -373,3 +377,156 @@ def test_positions_in_km_scale_every_length_and_nothing_else():
     p_nd = project(nd, reference_frontal_points(nd, 4)).p_tilde
     p_km = project(km, reference_frontal_points(km, 4)).p_tilde
     np.testing.assert_allclose(p_km, 500.0 * p_nd, rtol=1e-9, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------------
+# The paper's regime: the tilted branch, its Hopf bifurcation, a travelling meander
+# ------------------------------------------------------------------------------------------
+
+
+def test_sparse_jacobian_is_the_time_steppers_linearisation() -> None:
+    # The assembled ∂R/∂ψ against central differences of the time stepper's own tendency (the
+    # flattened Arakawa kernel of _Block, a separate code path). Arakawa's Jacobian is bilinear,
+    # so the central difference is exact up to round-off for any ε.
+    p = GyreParameters(n=32, rossby=1.6e-3, reynolds=25.0)
+    rng = np.random.default_rng(7)
+    ny, nx = p.interior_shape
+    psi = rng.standard_normal((ny, nx))
+    v = rng.standard_normal((ny, nx))
+    A = dg.steady_jacobian(p, psi)
+    lap, _ = dg._sparse_operators(p)
+    blk = dg._Block(p, 1, np.dtype("float64"))
+
+    def f(ps: np.ndarray) -> np.ndarray:
+        z = np.zeros(p.padded_shape)
+        z[1:-1, 1:-1] = (lap @ ps.ravel()).reshape(ny, nx)
+        out = blk.tendency(z.reshape(-1).copy(), np.zeros(blk.size)).reshape(p.padded_shape)
+        return out[1:-1, 1:-1].ravel()
+
+    eps = 1e-3
+    fd = (f(psi + eps * v) - f(psi - eps * v)) / (2 * eps)
+    jv = A @ v.ravel()
+    assert np.max(np.abs(jv - fd)) < 1e-8 * np.max(np.abs(jv))
+    # and the residual is the stepper's tendency itself
+    np.testing.assert_allclose(dg.steady_residual(p, psi), f(psi), rtol=0,
+                               atol=1e-9 * np.max(np.abs(f(psi))))
+
+
+def test_newton_reproduces_the_picard_steady_state() -> None:
+    # a weakly inertial case where the independent Picard solver converges: same root
+    p = GyreParameters(n=32, rossby=1e-3, reynolds=1e-3 / 0.1**3)
+    picard = steady_state(p)
+    lap, dxo = dg._sparse_operators(p)
+    newton = dg.newton_steady_state(p, np.zeros(p.interior_shape))
+    assert newton.iterations <= 8  # quadratic convergence from the rest state
+    assert np.max(np.abs(newton.psi - picard.psi)) < 1e-9 * np.max(np.abs(picard.psi))
+
+
+@pytest.fixture(scope="module")
+def hopf(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """The default regime's tilted steady state, its eigenmodes, and a small ensemble."""
+    cache = tmp_path_factory.mktemp("hopf-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PURSUIT_REPLAY_CACHE", str(cache))
+        p = GyreParameters(n=64, rossby=dg.REGIMES["hopf"]["rossby"],
+                           reynolds=dg.REGIMES["hopf"]["reynolds"])
+        tilt = dg.tilted_steady_state(p)
+        stab = dg.linear_stability(p, tilt)
+        ens = dg.double_gyre(members=6, steps=176, seed=0, progress=False)
+    return {"params": p, "tilt": tilt, "stability": stab, "ensemble": ens, "cache": str(cache)}
+
+
+@pytest.mark.slow
+def test_the_default_regime_is_just_past_the_hopf_bifurcation_of_the_tilted_branch(hopf) -> None:  # type: ignore[no-untyped-def]
+    p, tilt, stab = hopf["params"], hopf["tilt"], hopf["stability"]
+    assert p.munk_width == pytest.approx(dg.MUNK_WIDTH) and p.inertial_width == pytest.approx(0.0395)
+    assert tilt.residual < 1e-10  # a root of the time stepper's own tendency
+    assert dg._asymmetry(tilt.zeta) > 1.0  # far from the mirror-symmetric branch
+    # the leading mode: oscillatory, growing slowly — e-folding ≈ 1.7 time units (85 outputs),
+    # period ≈ 21.8 outputs of 0.02 (the numbers quoted in the module docstring)
+    assert 0.4 < stab.growth_rate < 0.8
+    assert stab.period_outputs(0.02) == pytest.approx(21.8, abs=0.3)
+    assert stab.eigenvalues[1].real < -5.0  # the next mode is strongly damped
+    # the eigenpair against the time stepper's own tendency, matrix-free (exact central
+    # differences, the Jacobian being bilinear): f(ζ + εm) − f(ζ − εm) = 2ε λ m
+    blk = dg._Block(p, 1, np.dtype("float64"))
+    m = stab.modes[0]
+    lam = stab.eigenvalues[0]
+
+    def jv(v: np.ndarray) -> np.ndarray:
+        e = 1e-3 * np.max(np.abs(tilt.zeta)) / np.max(np.abs(v))
+        a = blk.tendency((tilt.zeta + e * v).reshape(-1).copy(), np.zeros(blk.size))
+        b = blk.tendency((tilt.zeta - e * v).reshape(-1).copy(), np.zeros(blk.size))
+        return ((a - b) / (2 * e)).reshape(p.padded_shape)
+
+    lhs = jv(m.real) + 1j * jv(m.imag)
+    assert np.max(np.abs(lhs - lam * m)) < 1e-6 * abs(lam) * np.max(np.abs(m))
+    # the crossing: continued down the branch, the mode is damped at δ_I = 0.0385 and growing
+    # at 0.039 — the Hopf point lies between (≈ 0.0386 by linear interpolation)
+    rates = {}
+    state = tilt
+    for d in (0.039, 0.0385):
+        q = dg._with_inertial_width(p, d)
+        state = dg.newton_steady_state(q, state.psi)
+        rates[d] = dg.linear_stability(q, state).growth_rate
+    assert rates[0.0385] < 0 < rates[0.039]
+
+
+def _fp(ens):  # type: ignore[no-untyped-def]
+    from recorders import projector as pj
+
+    refs = pj.reference_frontal_points(ens, 8)
+    return refs, pj.project(ens, refs)
+
+
+@pytest.fixture(scope="module")
+def hopf_fp(hopf):  # type: ignore[no-untyped-def]
+    return _fp(hopf["ensemble"])
+
+
+@pytest.mark.slow
+def test_fp_perturbations_are_a_travelling_wave(hopf, hopf_fp) -> None:  # type: ignore[no-untyped-def]
+    ens, (refs, proj) = hopf["ensemble"], hopf_fp
+    assert not proj.excluded.any()  # no member breaks down (P5) in the epoch
+    h = float(ens.x[1] - ens.x[0])
+    rms_cells = np.sqrt(np.mean(proj.p_tilde**2, axis=(0, 1))) / h
+    assert np.mean(rms_cells >= 2.0) >= 0.5  # several cells at most sites (§5.2)
+    y = proj.p_tilde - proj.p_tilde.mean(axis=1, keepdims=True)
+    X = np.fft.rfft(y, axis=1)  # (member, frequency, site)
+    S = np.mean(np.abs(X) ** 2, axis=(0, 2))
+    T = y.shape[1]
+    k = int(np.argmax(S[1:])) + 1
+    # a peak, not red noise: each bin's power is a mean of 6 members × 8 (correlated) sites, at
+    # least χ²(12)/12 per bin, so two bins of equal power differ by × 10 with p < 1e-4
+    assert k > 1 and S[k] > 10 * S[1]
+    # near the linear period (21.8 outputs), lengthened by the finite amplitude (the meander
+    # saturates towards a limit cycle); not the record length (red noise would peak there)
+    period = hopf["stability"].period_outputs(0.02)
+    assert period - period**2 / T <= T / k <= 1.5 * period
+    # travelling wave: the cross-spectral phase at the peak has one sign for every neighbouring
+    # pair, of a few to tens of degrees, and the coherence is ≈ 1 (for K = 6 independent
+    # realizations the coherence of unrelated signals is ≈ 1/√K ≈ 0.4)
+    Xk = X[:, k, :]
+    cs = np.mean(Xk[:, 1:] * np.conj(Xk[:, :-1]), axis=0)
+    coh = np.abs(cs) / np.sqrt(np.mean(np.abs(Xk[:, 1:]) ** 2, 0) * np.mean(np.abs(Xk[:, :-1]) ** 2, 0))
+    lag = np.degrees(np.angle(cs))
+    assert np.all(coh > 0.9)
+    assert np.all(np.sign(lag) == np.sign(lag[0])) and np.all((np.abs(lag) > 2) & (np.abs(lag) < 60))
+
+
+@pytest.mark.slow
+def test_identified_slowest_poles_are_complex_at_the_measured_period(hopf, hopf_fp) -> None:  # type: ignore[no-untyped-def]
+    from recorders.identification import identify_stochastic
+
+    _, proj = hopf_fp
+    data = proj.for_identification()
+    model = identify_stochastic(data, 16, future=4, past=4, weighting="cva", prefilter=0.5)
+    lam = model.eigenvalues
+    slow = lam[np.argsort(-np.abs(lam))[:2]]
+    assert np.all(np.abs(slow.imag) > 0) and slow[0] == pytest.approx(np.conj(slow[1]))
+    y = proj.p_tilde - proj.p_tilde.mean(axis=1, keepdims=True)
+    T = y.shape[1]
+    S = np.mean(np.abs(np.fft.rfft(y, axis=1)) ** 2, axis=(0, 2))
+    measured = T / (int(np.argmax(S[1:])) + 1)
+    period = 2 * math.pi / abs(np.angle(slow[0]))
+    assert abs(period - measured) <= measured**2 / T  # within one frequency bin

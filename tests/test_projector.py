@@ -720,3 +720,101 @@ def test_double_gyre_ensemble_projects_when_available(tmp_path, monkeypatch):
             )
             worst = max(worst, float(np.max(np.abs(v) / (g * h))))
     assert worst < 0.1
+
+
+# ------------------------------------------------------------------------------------------
+# Crossing orientation: only crossings with the reference gradient's orientation count
+# ------------------------------------------------------------------------------------------
+
+
+def _two_fronts(a0, b0, w):
+    """φ_i = tanh((y − 1 − a(x))/w) · tanh((y − 1 + b(x))/w): Φ = 0 at y = 1 + a (φ increasing
+    in y, the reference's orientation) and at y = 1 − b (φ decreasing: the opposite flank)."""
+    a = lambda X: a0 + 0.02 * X  # noqa: E731  slightly tilted fronts: a real 2-D contour
+    b = lambda X: b0 + 0.01 * X  # noqa: E731
+    return (lambda X, Y, t, i: np.tanh((Y - 1 - a(X)) / w) * np.tanh((Y - 1 + b(X)) / w)), a, b
+
+
+def test_crossing_against_the_reference_orientation_is_skipped_for_the_farther_right_one():
+    # reference front φ̄ increasing in y at y = 1 (ḡn = +y); the instance has its own front at
+    # y = 1 + a, 4–5 cells above, and a front of the opposite orientation at y = 1 − b, nearer
+    # (2–3 cells below): the nearest-crossing rule takes the wrong one, the oriented rule the
+    # right one. Expected positions are the analytic zeros (closed form), the tolerance the
+    # marching-squares bound of crossing_tolerance (straight line, tanh curvature ≤ 2/w² ·…).
+    w = 0.05
+    fn, a, b = _two_fronts(0.09, 0.05, w)
+    ens = make_ensemble(fn, level=0.0, nx=51, ny=101)  # h = 0.02
+    xs = np.array([0.3, 0.5, 0.7])
+    refs = pj.References(
+        p_bar=np.stack([xs, np.ones(3)], axis=-1)[None],
+        g_n=np.tile([0.0, 1.0], (1, 3, 1)),
+        G=np.full((1, 3), 1 / w),
+        level=0.0,
+    )
+    h = 0.02
+    # |∇φ| at a front ≥ tanh((a + b)/w)/w; |H| ≤ 2·(1/w²)·0.77 + cross terms: bound by 4/w²
+    tol = crossing_tolerance(h, h, 4 / w**2, math.tanh(0.14 / w) / w, 0.0, 1.0) + 1e-9
+    right = pj.project(ens, refs)
+    np.testing.assert_allclose(right.p_tilde[0, 0], a(xs), atol=tol)
+    assert not right.excluded[0]
+    assert np.all(right.skipped[0, 0] > 0)  # the nearer, wrongly oriented crossing was seen
+    anyway = pj.project(ens, refs, orientation="any")
+    np.testing.assert_allclose(anyway.p_tilde[0, 0], -b(xs), atol=tol)
+    assert np.all(anyway.skipped[0, 0] == 0)
+    # the same rule in the omniscient projector of a held-out instance
+    truth = pj.project_instance(ens["phi"].isel(member=0), refs)
+    np.testing.assert_allclose(truth.p_tilde[0, 0], a(xs), atol=tol)
+    # and the report counts the skipped crossings per site
+    rep = pj.constraint_report(ens, right)
+    np.testing.assert_array_equal(rep["p5_skipped_fraction"].values, [1.0, 1.0, 1.0])
+    assert "crossing against ḡ skipped" in pj.format_report(rep)
+    with pytest.raises(ProjectionError, match="orientation"):
+        pj.project(ens, refs, orientation="nearest")
+
+
+def test_only_wrongly_oriented_crossings_exclude_the_member_and_say_so():
+    w = 0.05
+    # member 1 has only a front of the opposite orientation (φ decreasing in y)
+    fn = lambda X, Y, t, i: (1 - 2 * i) * np.tanh((Y - 1.04) / w)  # noqa: E731
+    ens = make_ensemble(fn, members=2, level=0.0, nx=51, ny=101)
+    refs = pj.References(p_bar=np.array([[[0.5, 1.0]]]), g_n=np.array([[[0.0, 1.0]]]),
+                         G=np.array([[1 / w]]), level=0.0)
+    proj = pj.project(ens, refs)
+    assert proj.excluded.tolist() == [False, True]
+    assert proj.unplaced[1, 0, 0] == 2 and proj.unplaced[0, 0, 0] == 0
+    assert "against the reference gradient's orientation" in proj.reasons[1]
+    assert "step 0, site 0" in proj.reasons[1]
+    text = pj.format_report(pj.constraint_report(ens, proj))
+    assert "member 1: not placed: only crossings against" in text
+    # a field with no Φ-contour at all is "no crossing of C2"
+    flat = make_ensemble(lambda X, Y, t, i: 1.0 + 0 * X, level=0.0, nx=11, ny=11)
+    none = pj.project(flat, pj.References(p_bar=refs.p_bar, g_n=refs.g_n, G=refs.G, level=0.0))
+    assert none.unplaced[0, 0, 0] == 1 and "no crossing of C2" in none.reasons[0]
+
+
+def test_report_gives_the_amplitude_per_site_and_the_rule_behind_each_exclusion():
+    # p̃ of member i at site j is the closed-form offset c_i (a straight front moved rigidly),
+    # so RMS p̃ over members is √(mean c_i²) at every site, in length units and in cells.
+    w = 0.08
+    c = np.array([-0.06, -0.02, 0.0, 0.02, 0.06, 0.04])
+    jumper = 5  # its front jumps by 0.2 at t = 3 (10 cells): the jump rule
+
+    def fn(X, Y, t, i):
+        return np.tanh((Y - 1.0 - c[i] - (0.2 if (i == jumper and t == 3) else 0.0)) / w)
+
+    ens = make_ensemble(fn, members=c.size, steps=6, level=0.0, nx=51, ny=101)
+    refs = pj.References(
+        p_bar=np.tile([[0.3, 1.0], [0.6, 1.0]], (6, 1, 1)), g_n=np.tile([0.0, 1.0], (6, 2, 1)),
+        G=np.full((6, 2), 1 / w), level=0.0,
+    )
+    proj = pj.project(ens, refs)
+    assert proj.excluded.tolist() == [False] * 5 + [True]
+    assert proj.reasons[jumper].startswith("jump: Δp̃ z=") and "(step 2, site 0)" in proj.reasons[jumper]
+    rep = pj.constraint_report(ens, proj)
+    expect = math.sqrt(np.mean(c[:5] ** 2))
+    h = 0.02
+    # |∇φ| = 1/w at a tanh front; max |d²tanh(u)/du²| = 4/(3√3) ≈ 0.7698
+    tol = crossing_tolerance(h, h, 0.7698 / w**2, 1 / w, 0.0, 1.0)
+    np.testing.assert_allclose(rep["amplitude_rms"].values, expect, atol=tol)
+    np.testing.assert_allclose(rep["amplitude_rms_cells"].values, expect / h, atol=tol / h)
+    assert "RMS p̃ [grid cells]" in pj.format_report(rep)

@@ -224,6 +224,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: {w.message}", file=sys.stderr)
     shape = tuple(int(v) for v in (data.shape if hasattr(data, "shape") else np.shape(data)))
     print(_summary(model, local, shape))  # type: ignore[arg-type]
+    # FP amplitude per site (the report's RMS p̃ rows), and the Hankel singular values under
+    # both weightings: the model uses --weighting; PC shows a dominant oscillator's break at two
+    units = report.attrs.get("length_units", "")
+    print(f"  FP amplitude, RMS p̃ per site [{units}]: "
+          + " ".join(f"{v:.3g}" for v in report["amplitude_rms"].values))
+    print("  FP amplitude per site [grid cells]: "
+          + " ".join(f"{v:.2f}" for v in report["amplitude_rms_cells"].values))
+    hsv_w = {w: np.asarray(ident.hankel_singular_values(data, future=args.future, past=args.past,
+                                                        weighting=w, prefilter=args.prefilter))
+             for w in ("cva", "pc")}
+    for w, v in hsv_w.items():
+        mark = " (the model's)" if w == model.weighting else ""
+        print(f"  Hankel singular values, {w}{mark}: " + " ".join(f"{x:.3g}" for x in v[:8])
+              + (" …" if v.size > 8 else ""))
 
     if args.save_model:
         ident.save_model(args.save_model, model)
@@ -248,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
             scalar_label=(f"{attrs.get('scalar_name', 'φ')} [{attrs['scalar_units']}]"
                           if attrs.get("scalar_units") else attrs.get("scalar_name")),
             title=str(attrs.get("source", args.ensemble)),
+            hsv_weightings=hsv_w,
         )
         for name, path in written.items():
             print(f"figure {name}: {path}")

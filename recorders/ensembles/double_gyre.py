@@ -144,13 +144,15 @@ HOPF_INERTIAL_WIDTH: Final[float] = 0.0395
 #: Defaults of each regime (every one can be overridden by its keyword).
 REGIMES: Final[dict[str, dict[str, Any]]] = {
     "hopf": dict(rossby=HOPF_INERTIAL_WIDTH**2, reynolds=HOPF_INERTIAL_WIDTH**2 / MUNK_WIDTH**3,
-                 perturbation=0.02, wind_noise=0.0, burn_in=10),
+                 perturbation=0.05, wind_noise=0.0, burn_in=10, region=(0.2, 0.5, 0.9, 1.5)),
     "stochastic-wind": dict(rossby=1.0e-3, reynolds=16.0, perturbation=1e-4, wind_noise=0.03,
-                            burn_in=50),
+                            burn_in=50, region=(0.05, 0.5, 0.75, 1.25)),
 }
 
-#: Suggested region of interest for the reference front (the inter-gyre jet), basin units.
-DEFAULT_REGION: Final[tuple[float, float, float, float]] = (0.05, 0.5, 0.75, 1.25)
+#: Suggested region of interest for the reference front of the default (Hopf) regime, basin
+#: units: the jet's eastern end, where it wraps around the northern gyre's inertial recirculation
+#: and the meander is largest.
+DEFAULT_REGION: Final[tuple[float, float, float, float]] = (0.2, 0.5, 0.9, 1.5)
 
 _SOLVER_VERSION: Final[int] = 2
 
@@ -1505,7 +1507,8 @@ def double_gyre(
         raise EnsembleError(f"cache = {cache!r}; use True, False or 'spin-up'")
     use_cache = cache is True and not isinstance(seed, np.random.Generator)
     key = _ensemble_key(
-        **params.as_dict(), regime=regime, members=members, steps=steps,
+        **params.as_dict(), regime=regime, region=list(dflt["region"]), members=members,
+        steps=steps,
         seed=None if isinstance(seed, np.random.Generator) else int(seed),
         spinup=float(spinup), dt_out=float(dt_out), perturbation=float(perturbation),
         wind_spread=float(wind_spread), wind_noise=float(wind_noise),
@@ -1585,7 +1588,7 @@ def double_gyre(
         length_units="L",
         time_units="L/U",
         synthetic=False,
-        region=DEFAULT_REGION,
+        region=tuple(dflt["region"]),
         attrs={
             "description": "wind-driven double gyre, barotropic vorticity on a beta-plane, "
             "free-slip closed basin [0,1]x[0,2] (Reed & Hover 2014, section 5.2)",
