@@ -1,5 +1,10 @@
 """The wind-driven double gyre of paper §5.2: a barotropic vorticity solver and its ensemble.
 
+Also here (supporting §5.2's "just starting to become unstable"): the tilted steady branch by
+Newton continuation with the exact sparse Jacobian, and its linear stability (eigenvalues of the
+linearised operator by shift-invert Arnoldi), which locate the Hopf bifurcation the default
+regime sits just past.
+
 Reed & Hover (2014) study "a 176-timestep period that takes place when the gyre system is just
 starting to become unstable, soon after which all structure is lost", and follow a vorticity
 contour. Their ensemble came from a finite-volume Navier–Stokes code (Ueckermann & Lermusiaux
@@ -23,31 +28,42 @@ The boundary-layer widths are the Munk width ``δ_M = (Ro/Re)^{1/3}`` and the in
 ``δ_I = Ro^{1/2}``. The interior obeys Sverdrup balance ``β ψ_x ≈ F``, i.e.
 ``ψ ≈ (1 − x) sin(πy)``, closed by a western boundary current.
 
-Default regime: ``Ro = 0.001``, ``Re = 16`` (``δ_M = (Ro/Re)^{1/3} ≈ 0.040``, 2.5 cells at
-``n = 64``; ``δ_I = √Ro ≈ 0.032``), ``r = 0``, with a stochastic wind. With the Munk width held
-at 0.04, the steady symmetric double gyre (``ζ(x, 2 − y) = −ζ(x, y)``, inter-gyre jet along
-``y = 1``) loses stability at ``δ_I ≈ 0.033`` to an antisymmetric, jet-shifting mode (a
-pitchfork: at ``Ro = 0.0012, Re = 19`` members settle on a steady tilted jet; at ``Ro = 0.0016,
-Re = 25`` the flow relaxation-oscillates between the symmetric state and either tilted branch
-with period ≈ 2.5–3, and the zero-vorticity line jumps between branches — the P5 breakdown the
-projector rightly rejects). The default sits just *below* that threshold: the least-damped
-antisymmetric modes decay slowly (a perturbation decays at ≈ 3 per time unit with a damped
-oscillation of period ≈ 0.5, measured here), so the jet responds strongly but linearly to
-weather. Each member's wind curl is ``F_m(y, t) = F(y) + (1/Ro) Σ_j a_mj(t) S_j(y)`` with the
-shapes :func:`wind_shapes` (``−sin(jπy/2)``, j = 1..3: jet shift, amplitude, gyre shape) and
-independent red (Ornstein–Uhlenbeck) coefficients of standard deviation ``wind_noise = 0.03``
-of the mean curl and memory ``τ = 0.15`` (7.5 outputs), drawn from the member's own generator
-(:func:`red_wind_coefficients`). Members start from the spun-up symmetric state (plus the tiny
-smooth perturbation) and are integrated ``burn_in = 50`` outputs (1.0 ≈ 7 τ, ≫ the modes' decay
-time) before recording, so the 176 recorded outputs are a statistically stationary, locally
-linear stochastic response: FP perturbations of ≈ 0.9 grid cells RMS (≈ 14 km with the
-default 1000 km basin; measured on 12 members × 176 outputs: 0/12 members excluded by the
-projector's P5 rule, largest single step 22 km). The amplitude is capped by the level set:
-at ``wind_noise = 0.04`` a third of the members already flip between contour branches, at
-0.12 all do. The perturbations are coordinated along the jet (correlation ≈ 1 between neighbouring sites, decreasing to ≈ −0.3
-between the western and eastern ends, a seesaw about a node near the jet's tip), with no
-contour switching. (Set ``wind_noise = 0`` and ``burn_in = 0`` for the deterministic
-initial-value ensemble of the original design.)
+Regimes
+-------
+Both regimes hold the Munk width ``δ_M = (Ro/Re)^{1/3} = 0.04`` (2.5 cells at ``n = 64``) and
+differ in the inertial width ``δ_I = √Ro``. Measured here with this module's own solver: the
+steady symmetric double gyre (``ζ(x, 2 − y) = −ζ(x, y)``, inter-gyre jet along ``y = 1``) loses
+stability at ``δ_I ≈ 0.033`` to a real, jet-shifting mode (a pitchfork); past it the stable
+states are two mirror-image *tilted* steady branches. On the tilted branch the least-damped
+eigenmode is oscillatory and crosses into instability at ``δ_I ≈ 0.0386`` (a Hopf
+bifurcation): by :func:`linear_stability` on the Newton-continued branch, its growth rate is
+σ = −1.50 at δ_I = 0.037, −0.52 at 0.038, −0.107 at 0.0385, +0.259 at 0.039 and +0.579 at
+0.0395, with period 0.47–0.44 (23.7–21.8 outputs of 0.02).
+
+* ``regime = "hopf"`` (default) — the paper's "period … when the gyre system is just starting to
+  become unstable": ``δ_I = 0.0395`` (``Ro = 1.56025e-3``, ``Re = 24.379``), just past the Hopf
+  point. The leading mode has σ = +0.579 (e-folding time 1.73 = 86 outputs) and
+  ω = 14.41 (period 0.436 = 21.8 outputs); the next mode is damped at σ = −8.0. Members start
+  from the unstable tilted steady state (:func:`tilted_steady_state`: relaxation at
+  ``δ_I = 0.037`` where the branch is stable, then Newton continuation; cached) plus a smooth
+  random vorticity perturbation (:func:`smooth_perturbations`, member ``m``'s own generator) of
+  ``perturbation = 5 %`` of the state's RMS vorticity — the ensemble's uncertainty is in the
+  initial conditions (§2.7) — and are integrated ``burn_in = 10`` outputs before recording, with
+  the steady wind. The meander grows along the jet and lengthens its period as it saturates
+  towards a limit cycle. Measured on 8 members × 176 outputs (seed 0, Φ = 0, the default
+  region around the jet's eastern end): 0/8 members excluded by the projector, FP RMS 1.1–3.6
+  grid cells per site (≥ 2 cells at 6 of 8), a spectral peak at 27.7 outputs (48× the power of
+  the lowest frequency), coherence ≥ 0.99 between neighbouring sites and a phase lag growing by
+  15–21° per site from site 0 to site 7: a wave travelling downstream along the front.
+* ``regime = "stochastic-wind"`` — the earlier design, ``Ro = 0.001``, ``Re = 16`` (δ_I ≈
+  0.032, just *below* the pitchfork), members started from the spun-up symmetric state and
+  driven by red wind noise: each member's wind curl is ``F_m(y, t) = F(y) + (1/Ro) Σ_j a_mj(t)
+  S_j(y)`` with the shapes :func:`wind_shapes` (``−sin(jπy/2)``, j = 1..3) and independent
+  Ornstein–Uhlenbeck coefficients of standard deviation ``wind_noise = 0.03`` of the mean curl
+  and memory ``τ = 0.15`` (:func:`red_wind_coefficients`), after a ``burn_in = 50``-output
+  burn-in. Its least-damped mode is real (σ ≈ −2.9), so its FP perturbations are red noise
+  (≈ 0.9 grid cells RMS, a seesaw across the jet), not a travelling wave.
+
 The scalar of the ensemble is the relative vorticity ζ, with default level Φ = 0: the line of
 zero vorticity between the gyres, where the jet is.
 
@@ -1418,7 +1434,7 @@ def double_gyre(
     cache: bool | Literal["spin-up"] = True,
     progress: bool = True,
 ) -> xr.Dataset:
-    """An ensemble of the wind-driven double gyre just past its first instability (§5.2).
+    """An ensemble of the wind-driven double gyre at the onset of instability (§5.2).
 
     Parameters
     ----------
@@ -1430,16 +1446,21 @@ def double_gyre(
         Source of the initial perturbations and wind perturbations; member ``i`` draws from
         the ``i``-th spawned child generator, so the first members do not depend on
         ``members``.
+    regime : {"hopf", "stochastic-wind"}, keyword-only
+        The regime (module docstring): ``"hopf"`` starts members near the tilted steady state
+        just past its Hopf bifurcation; ``"stochastic-wind"`` from the spun-up symmetric state,
+        driven by red wind noise. It sets the defaults of ``rossby``, ``reynolds``,
+        ``perturbation``, ``wind_noise``, ``burn_in`` and the region (:data:`REGIMES`).
     n, rossby, reynolds, friction : keyword-only
         Grid and nondimensional parameters (see :class:`GyreParameters` and the module
-        docstring).
+        docstring); ``None`` takes the regime's value.
     spinup : float, keyword-only
-        Spin-up time from rest (float64, one member, cached).
+        Spin-up time from rest (float64, one member, cached; ``"stochastic-wind"`` only).
     dt_out : float, keyword-only
         Output interval in units of ``L/U``.
     perturbation : float, keyword-only
         RMS of each member's smooth initial vorticity perturbation, relative to the RMS of
-        the spun-up vorticity.
+        the initial state's vorticity (the regime's default if ``None``).
     wind_spread : float, keyword-only
         Relative standard deviation of a per-member wind amplitude ``1 + wind_spread·η``.
     dtype : {"float32", "float64"}, keyword-only
@@ -1452,9 +1473,9 @@ def double_gyre(
     cfl : float, keyword-only
         Safety factor on the AB3 stability limit.
     cache : bool or "spin-up", keyword-only
-        Read and write the spin-up and the ensemble in the user cache folder
-        (``$PURSUIT_REPLAY_CACHE`` or ``~/.cache/pursuit_replay``); the ensemble only for an
-        integer seed. ``"spin-up"`` caches the spin-up only.
+        Read and write the initial state (spin-up or tilted steady state) and the ensemble in
+        the user cache folder (``$PURSUIT_REPLAY_CACHE`` or ``~/.cache/pursuit_replay``); the
+        ensemble only for an integer seed. ``"spin-up"`` caches the initial state only.
     progress : bool, keyword-only
         Show a progress bar on stderr.
     length_scale_km : float or None, keyword-only
