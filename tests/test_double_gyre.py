@@ -530,3 +530,25 @@ def test_identified_slowest_poles_are_complex_at_the_measured_period(hopf, hopf_
     measured = T / (int(np.argmax(S[1:])) + 1)
     period = 2 * math.pi / abs(np.angle(slow[0]))
     assert abs(period - measured) <= measured**2 / T  # within one frequency bin
+
+
+@pytest.mark.slow
+def test_pc_weighting_shows_one_oscillator_and_cva_does_not(hopf_fp, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # Fig. 4 (middle): "only one clear break point, at a model order of two". With PC weighting
+    # the singular values are those of the weighted covariance of future and past: one
+    # oscillator (a travelling wave is one mode seen with a phase shift at each site) gives two
+    # dominant values. CVA normalises every canonical direction to a correlation in [0, 1] and
+    # flattens the break; the recipe's model uses CVA (and order 16, as the paper).
+    from recorders import plots
+    from recorders.identification import hankel_singular_values
+
+    _, proj = hopf_fp
+    data = proj.for_identification()
+    pc = hankel_singular_values(data, weighting="pc", prefilter=0.5)
+    cva = hankel_singular_values(data, weighting="cva", prefilter=0.5)
+    ratios = pc[:6] / pc[1:7]
+    assert int(np.argmax(ratios)) == 1 and ratios[1] > 10  # the break is after the second
+    assert cva[2] > 0.9 * cva[1]  # no break at two with CVA
+    out = plots.save_figure(plots.hankel_weightings_figure({"cva": cva, "pc": pc}, 16, used="cva"),
+                            tmp_path / "hsv.png")
+    assert out.stat().st_size > 10_000

@@ -644,4 +644,9 @@ def test_command_chained_mass(tmp_path, capsys):
     assert_valid_model(m)
     assert abs(m.spectral_radius - math.exp(-0.005)) < 0.02
     assert {p.name for p in (tmp_path / "png").iterdir()} == {
-        "hankel_singular_values.png", "correlations.png", "traces.png", "c2_slices.png"}
+        "hankel_singular_values.png", "hankel_weightings.png", "correlations.png", "traces.png",
+        "c2_slices.png"}
+    # the amplitude per site and the singular values under both weightings, the model's marked
+    assert "FP amplitude per site [grid cells]:" in out
+    assert "Hankel singular values, cva (the model's):" in out
+    assert "Hankel singular values, pc:" in out
