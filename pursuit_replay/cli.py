@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "identify": "recorders.commands.identify",
     "record": "recorders.commands.record",
     "sweep": "recorders.commands.sweep",
+    "tradeoff": "recorders.commands.tradeoff",
     "analyze": "pursuit_replay.commands.analyze",
     "export": "pursuit_replay.commands.export",
     "bench": "recorders.commands.bench",

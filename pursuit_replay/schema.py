@@ -51,6 +51,7 @@ __all__ = [
     "REQUIRED_TOPICS",
     "OPTIONAL_TOPICS",
     "CONFIG_FIELDS",
+    "STUDY_CONFIG_FIELDS",
     "REQUIRED_CONFIG",
     "Status",
     "json_schema",
@@ -227,6 +228,22 @@ CONFIG_FIELDS: dict[str, str] = {
     "length_units": "name of the length unit L",
     "scalar_name": "name of the scalar φ",
     "scalar_units": "name of the unit Φ",
+}
+
+#: Optional configuration keys of a deployment trade-off study (``pursuit-replay tradeoff``):
+#: present only in its logs, so an analyzer can group missions by the study's axes. ``axes``
+#: names the keys that vary in the study (any of the others, and ``n_sites`` / ``r_q`` above).
+STUDY_CONFIG_FIELDS: dict[str, str] = {
+    "axes": "names of the configuration keys that are the study's axes (list of str)",
+    "study_point": "identifier of the study's grid point the mission belongs to (str)",
+    "link_quality": "link quality level q: α, β scaled toward 1 (α' = α + q(1 − α)) or, in "
+    "uniform mode, α_j = β_j = q (number in [0, 1])",
+    "link_mode": "how link_quality sets α, β: toward-one | uniform (str; null without it)",
+    "burst_length": "Gilbert–Elliott mean loss-burst length in steps (number ≥ 1, GE only)",
+    "r_phi_multipliers": "per-vehicle sensor noise multipliers m_j: vehicle j's R_φ is "
+    "r_phi · m_j (list of N)",
+    "fleet": "label of the fleet's sensor mix, e.g. '2×0.25 + 6×4' (str)",
+    "fleet_cost": "the fleet's cost from the study's cost table (number; null when none)",
 }
 
 REQUIRED_CONFIG: tuple[str, ...] = (

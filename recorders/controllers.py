@@ -684,7 +684,7 @@ def design_controller(
     local_model: Any = None,
     exact: Any = None,
     G: Any,
-    r_phi: float,
+    r_phi: float | np.ndarray,
     r_q: float | None = None,
     q_q: float | None = None,
     alpha: Any = None,
@@ -708,8 +708,9 @@ def design_controller(
         ``(A_d, C_d, Q_d)`` (or the 5-tuple general form); required by exact.
     G : array_like
         ``(N,)`` or ``(T, N)`` gradient magnitudes (time-averaged for design).
-    r_phi : float
-        ``R_φ`` the filter assumes.
+    r_phi : float or array_like (N,)
+        ``R_φ`` the filter assumes: one variance, or one per vehicle (a heterogeneous fleet,
+        ``R_φ = diag(r_φ,j)``; see :func:`~recorders.estimators.integrated_system`).
     r_q, q_q : float, optional
         Vehicle noise variances (default 0.01 each, §6.2.2; override those of ``vehicles``).
     alpha, beta : array_like, optional

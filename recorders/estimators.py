@@ -338,7 +338,8 @@ class IntegratedSystem:
     fp : FrontalPointModel
     fleet : Fleet
     G : ndarray, (N,)
-    r_phi : float
+    r_phi : float or ndarray (N,)
+        ``R_φ``: one variance for all vehicles, or one per vehicle (``R_φ = diag(r_φ,j)``).
     A, B, Q : ndarray
         ``(n, n)``, ``(n, N)``, ``(n, n)``.
     H, R : ndarray
@@ -357,7 +358,7 @@ class IntegratedSystem:
     fp: FrontalPointModel
     fleet: Fleet
     G: np.ndarray
-    r_phi: float
+    r_phi: float | np.ndarray
     A: np.ndarray
     B: np.ndarray
     Q: np.ndarray
@@ -413,7 +414,7 @@ class IntegratedSystem:
 
 
 def integrated_system(
-    fp: FrontalPointModel, fleet: Fleet, *, G: Any, r_phi: float
+    fp: FrontalPointModel, fleet: Fleet, *, G: Any, r_phi: float | np.ndarray
 ) -> IntegratedSystem:
     """Build eqs. (4)–(6) from an FP model, a fleet, the gradients and ``R_φ``.
 
@@ -425,17 +426,16 @@ def integrated_system(
         ``N`` vehicles.
     G : array_like
         ``(N,)`` gradient magnitudes ``|∇φ̄(p̄_j)|`` (a ``(T, N)`` array is averaged in time).
-    r_phi : float
-        ``R_φ`` > 0, scalar-field measurement noise variance.
+    r_phi : float or array_like (N,)
+        ``R_φ`` > 0, scalar-field measurement noise variance: one value for every vehicle, or
+        one per vehicle (a heterogeneous fleet, ``R_φ = diag(r_φ,j)``).
     """
     big_n = fp.n_sites
     if fleet.n_vehicles != big_n:
         raise DesignError(
             f"the FP model has N={big_n} sites but the fleet has {fleet.n_vehicles} vehicles"
         )
-    r_phi = float(r_phi)
-    if not (np.isfinite(r_phi) and r_phi > 0):
-        raise DesignError(f"r_phi={r_phi!r} must be a finite variance > 0")
+    r_phi = _r_phi_value(r_phi, big_n)
     g = _gradient_vector(G, big_n)
     n_p, n_q = fp.n_states, fleet.order
     n = n_p + n_q
@@ -454,7 +454,7 @@ def integrated_system(
     h_q[:, n_p:] = fleet.C
     H = np.vstack([g[:, None] * h_phi0, h_q])
     R = np.zeros((2 * big_n, 2 * big_n))
-    R[:big_n, :big_n] = g[:, None] * fp.Rv * g[None, :] + r_phi * np.eye(big_n)
+    R[:big_n, :big_n] = g[:, None] * fp.Rv * g[None, :] + _r_phi_matrix(r_phi, big_n)
     R[big_n:, big_n:] = fleet.R
     S = np.zeros((n, 2 * big_n))
     S[:n_p, :big_n] = -fp.S * g[None, :]
@@ -472,6 +472,35 @@ def integrated_system(
         v.setflags(write=False)
     g.setflags(write=False)
     return IntegratedSystem(fp=fp, fleet=fleet, G=g, r_phi=r_phi, **arrays)
+
+
+# --- per-vehicle R_φ (a heterogeneous fleet): a scalar stays a float, so a homogeneous fleet's
+# matrices are bit for bit those of r_φ·I; a vector is kept as a read-only (N,) array.
+
+
+def _r_phi_value(r_phi: Any, big_n: int) -> float | np.ndarray:
+    """``r_phi`` checked: a finite float > 0, or an (N,) array of them."""
+    if np.ndim(r_phi) == 0:
+        value = float(r_phi)
+        if not (np.isfinite(value) and value > 0):
+            raise DesignError(f"r_phi={r_phi!r} must be a finite variance > 0")
+        return value
+    vec = np.array(r_phi, dtype=float)
+    if vec.shape != (big_n,):
+        raise DesignError(
+            f"r_phi has shape {vec.shape}: give one variance, or one per vehicle ({big_n},)"
+        )
+    if not np.all(np.isfinite(vec) & (vec > 0)):
+        raise DesignError(f"r_phi={vec.tolist()} must hold finite variances > 0")
+    vec.setflags(write=False)
+    return vec
+
+
+def _r_phi_matrix(r_phi: float | np.ndarray, big_n: int) -> np.ndarray:
+    """``R_φ`` as an (N, N) matrix: ``r_φ I`` or ``diag(r_φ,j)``."""
+    if np.ndim(r_phi) == 0:
+        return r_phi * np.eye(big_n)
+    return np.diag(np.asarray(r_phi, dtype=float))
 
 
 def _predictor_gain(system: IntegratedSystem | LinearSystem, P: np.ndarray) -> np.ndarray:
@@ -706,7 +735,7 @@ class NetworkedKalmanFilter:
         self._G = g.copy()
         np.multiply(g[:, None], self._H_phi0, out=self._H[:big_n])
         self._R[:big_n, :big_n] = g[:, None] * self._fp_Rv * g[None, :]
-        self._R[:big_n, :big_n] += self.system.r_phi * np.eye(big_n)
+        self._R[:big_n, :big_n] += _r_phi_matrix(self.system.r_phi, big_n)
         np.multiply(-self._fp_S, g[None, :], out=self._Sz[:n_p, :big_n])
         np.multiply(-self._fp_Rv, g[None, :], out=self._Sz[n:, :big_n])
 

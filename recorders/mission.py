@@ -356,6 +356,7 @@ def run_mission(
     log_path: str | os.PathLike[str] | None = None,
     record_field: bool = False,
     burst_length: float | Sequence[float] | None = None,
+    r_phi_multipliers: Sequence[float] | np.ndarray | None = None,
 ) -> MissionResult:
     """Fly one closed-loop mission on the held-out instance and (optionally) record it.
 
@@ -388,6 +389,10 @@ def run_mission(
         ``recorder`` must then have been created with ``field_topic=True``).
     burst_length : float, optional
         GE channel only: mean loss-burst length in steps.
+    r_phi_multipliers : array_like (N,), optional
+        A heterogeneous fleet: vehicle j's true noise variance is ``r_phi · m_j``
+        (``R_φ = diag(r_phi · m_j)``); ``r_phi`` stays the base level the configuration
+        records. A design made here by name assumes the same per-vehicle ``R_φ``.
 
     Returns
     -------
@@ -399,6 +404,7 @@ def run_mission(
     n, t_steps = scenario.n_sites, scenario.n_steps
     alpha_v = probability_vector("alpha", alpha, n)
     beta_v = probability_vector("beta", beta, n)
+    r_phi_true = _per_vehicle_r_phi(r_phi, r_phi_multipliers, n)
     if isinstance(design, str):
         design = design_controller(
             design,  # type: ignore[arg-type]
@@ -406,7 +412,7 @@ def run_mission(
             local_model=scenario.local_model,
             exact=scenario.exact,
             G=scenario.G,
-            r_phi=r_phi,
+            r_phi=r_phi_true,
             r_q=r_q,
             q_q=q_q,
             alpha=alpha_v,
@@ -428,6 +434,8 @@ def run_mission(
         scenario, design, channel=channel, alpha=alpha_v, beta=beta_v,
         r_phi=r_phi, r_q=r_q, q_q=q_q, seed=seed,
     )
+    if r_phi_multipliers is not None:
+        config["r_phi_multipliers"] = [float(v) for v in np.ravel(r_phi_multipliers)]
     streams = np.random.SeedSequence(seed).spawn(4)
     chan = make_channel(
         channel, n_sites=n, seed=streams[3], alpha=alpha_v, beta=beta_v,
@@ -442,8 +450,25 @@ def run_mission(
             attachments=mission_attachments(scenario, design, channel=chan),
             field_topic=bool(record_field and scenario.field_snapshot is not None),
         ) as rec:
-            return _fly(scenario, design, chan, streams, config, r_phi, r_q, q_q, rec, record_field)
-    return _fly(scenario, design, chan, streams, config, r_phi, r_q, q_q, recorder, record_field)
+            return _fly(scenario, design, chan, streams, config, r_phi_true, r_q, q_q, rec,
+                        record_field)
+    return _fly(scenario, design, chan, streams, config, r_phi_true, r_q, q_q, recorder,
+                record_field)
+
+
+def _per_vehicle_r_phi(
+    r_phi: float, multipliers: Sequence[float] | np.ndarray | None, n: int
+) -> float | np.ndarray:
+    """The true R_φ the sensors draw from: ``r_phi`` (all vehicles) or ``r_phi · m_j`` (N,)."""
+    if multipliers is None:
+        return r_phi
+    m = np.asarray(multipliers, dtype=float)
+    if m.shape != (n,) or not np.all(np.isfinite(m) & (m > 0)):
+        raise PursuitError(
+            f"r_phi_multipliers must hold {n} finite numbers > 0 (one per vehicle), got "
+            f"{np.asarray(multipliers).tolist()}"
+        )
+    return float(r_phi) * m
 
 
 def _fly(
@@ -452,7 +477,7 @@ def _fly(
     chan: Any,
     streams: list[np.random.SeedSequence],
     config: dict[str, Any],
-    r_phi: float,
+    r_phi: float | np.ndarray,
     r_q: float,
     q_q: float,
     recorder: Any,
@@ -462,7 +487,7 @@ def _fly(
     fleet = design.fleet
     k = fleet.vehicle.order
     nu_phi = np.random.default_rng(streams[0]).standard_normal((t_steps, n))
-    nu_phi *= np.sqrt(r_phi)
+    nu_phi *= np.sqrt(r_phi)  # r_phi: a float, or (N,) per vehicle (broadcast over sites)
     nu_q = np.random.default_rng(streams[1]).standard_normal((t_steps, n))
     nu_q *= np.sqrt(r_q)
     w_q = np.random.default_rng(streams[2]).standard_normal((t_steps, n * k))

@@ -5,6 +5,11 @@ by default, ``--csv`` or ``--json``), the crossovers (e.g. the Rφ above which A
 Loners) and the logs left out (truncated, failed, incomplete, unreadable, duplicated), and
 optionally writes the Fig. 10 and Fig. 11 style PNGs (``--plots DIR``).
 
+Logs of a deployment trade-off study (``pursuit-replay tradeoff``; their configuration names
+its axes) are grouped by every axis found, or by ``--by NAME[,NAME]`` (the others pooled), and
+the deployment questions are answered in words (``--target E`` for the vehicles needed) and,
+with ``--plots``, in figures (:mod:`pursuit_replay.tradeoff`).
+
 Output streams. The table (or CSV/JSON) goes to stdout. With ``--csv`` the crossovers and the
 left-out logs go to stderr as text (CSV holds the table only); with ``--json`` they are part of
 the JSON list (``"kind": "crossover"`` / ``"left_out"`` rows after the ``"summary"`` rows) and a
@@ -44,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="log reader: this module's filtered reader (default) or "
                         "pursuit_replay.replay.open_log; the numbers are identical")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # deployment trade-off studies (pursuit_replay.tradeoff)
+    parser.add_argument("--by", metavar="NAME[,NAME]", default=None,
+                        help="trade-off study logs: group by these axes (default: every axis "
+                        "found in the configurations; n_sites, link_quality, burst_length, "
+                        "r_phi_multipliers, r_q)")
+    parser.add_argument("--target", metavar="E", type=float, default=None,
+                        help="trade-off study logs: the normalised error a deployment must "
+                        "reach (answers 'how many vehicles')")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise PursuitError(f"--workers must be a positive integer, got {args.workers}")
+    if _is_study(args):
+        return _run_study(args)
     analysis = analyze_logs(args.logs, workers=args.workers, reader=args.reader,
                             progress=not args.no_progress and sys.stderr.isatty())
     if args.json:
@@ -73,5 +88,47 @@ def run(args: argparse.Namespace) -> int:
         written = write_figures(analysis, Path(args.plots), r_phi=args.r_phi, site=args.site,
                                 reader=args.reader)
         for p in written:
+            print(f"wrote {p}", file=sys.stderr)
+    return 0
+
+
+# --- deployment trade-off studies: logs whose configuration names study axes -----------------
+
+
+def _is_study(args: argparse.Namespace) -> bool:
+    from pursuit_replay.analysis import collect_logs
+    from pursuit_replay.tradeoff import is_study_log
+
+    if args.by is not None or args.target is not None:
+        return True
+    files = collect_logs(args.logs)
+    return is_study_log(files[0])
+
+
+def _run_study(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pursuit_replay.errors import PursuitError
+    from pursuit_replay.tradeoff import analyze_study
+
+    by = None
+    if args.by is not None:
+        by = [b.strip() for b in args.by.split(",") if b.strip()]
+        if not by:
+            raise PursuitError(f"--by: give axis names, got {args.by!r}")
+    if args.target is not None and not args.target > 0:
+        raise PursuitError(f"--target must be a normalised error > 0, got {args.target}")
+    study = analyze_study(args.logs, by=by, target=args.target, workers=args.workers,
+                          progress=not args.no_progress and sys.stderr.isatty())
+    if args.json:
+        print(study.to_json())
+    elif args.csv:
+        sys.stdout.write(study.to_csv())
+        print(study.answers_text(), file=sys.stderr)
+        print(study.left_out_text(), file=sys.stderr)
+    else:
+        print(study.to_text())
+    if args.plots:
+        for p in study.write_figures(Path(args.plots)):
             print(f"wrote {p}", file=sys.stderr)
     return 0
