@@ -503,15 +503,23 @@ class StudyAnalysis:
         if not self.equal_cost:
             out.append("- not answered: it needs fleet costs ([tradeoff.cost]) and at least two "
                        "fleets of the same cost in the logs")
+        lines: dict[tuple[Any, ...], list[EqualCost]] = {}
         for e in self.equal_cost:
-            where = _group_text(e.group)
-            fl = sorted(e.fleets, key=lambda f: f[1])
-            (b, eb, cb, _), (o, eo, co, _) = fl[0], fl[1]
-            half = math.sqrt((cb or 0.0) ** 2 + (co or 0.0) ** 2) if cb is not None and co is not None else None
-            verdict = ("beyond the 95 % intervals" if half is not None and eo - eb > half
-                       else "within the 95 % intervals")
-            out.append(f"- {e.dataset}{where}, cost {e.cost:g}, {e.controller}, Rφ/mean(|G|)² = "
-                       f"{e.r_phi_scaled:.3g}: {b} {eb:.3f} vs {o} {eo:.3f} ({verdict})")
+            lines.setdefault((e.dataset, e.group, e.cost, e.controller), []).append(e)
+        for (ds, group, cost, ctrl), items in lines.items():
+            wins: dict[str, list[tuple[float, bool]]] = {}
+            for e in sorted(items, key=lambda e: e.r_phi_scaled):
+                fl = sorted(e.fleets, key=lambda f: f[1])
+                (b, eb, cb, _), (_, eo, co, _) = fl[0], fl[1]
+                sure = cb is not None and co is not None and eo - eb > math.hypot(cb, co)
+                wins.setdefault(b, []).append((e.r_phi_scaled, sure))
+            parts = []
+            for fleet, at in sorted(wins.items(), key=lambda kv: kv[1][0][0]):
+                rs = ", ".join(f"{r:.3g}" for r, _ in at)
+                n_sure = sum(s for _, s in at)
+                parts.append(f"{fleet} is better at Rφ/mean(|G|)² = {rs} ({n_sure} of {len(at)} "
+                             f"beyond the 95 % intervals)")
+            out.append(f"- {ds}{_group_text(group)}, cost {cost:g}, {ctrl}: " + "; ".join(parts))
         return "\n".join(out)
 
     # ---- figures -----------------------------------------------------------------------

@@ -927,12 +927,21 @@ def run_study(
                 return sweep.Chunk(c.key, tuple(left), tuple(t.filename for t in left)) if left else None
 
             setup_args: tuple[Any, ...] = (study, scenarios) if in_process else (study,)
-            outcomes = sweep.run_chunks(
-                chunks, setup=sweep.WorkerSetup(_study_setup, setup_args, key),
-                chunk_function=_study_chunk, out_dir=out, workers=n_workers or None,
-                scheduler=scheduler, progress=progress, desc=f"tradeoff {study.name}",
-                still_missing=still_missing, in_process=in_process,
-            )
+            # in this process too, one BLAS thread: the pool's setting (its logs are then the
+            # same bytes), and a threaded BLAS only slows matrices of this size down
+            from threadpoolctl import threadpool_limits
+
+            limit = threadpool_limits(limits=1, user_api="blas") if in_process else None
+            try:
+                outcomes = sweep.run_chunks(
+                    chunks, setup=sweep.WorkerSetup(_study_setup, setup_args, key),
+                    chunk_function=_study_chunk, out_dir=out, workers=n_workers or None,
+                    scheduler=scheduler, progress=progress, desc=f"tradeoff {study.name}",
+                    still_missing=still_missing, in_process=in_process,
+                )
+            finally:
+                if limit is not None:
+                    limit.restore_original_limits()
         elapsed = time.perf_counter() - t0
     failures = tuple(sorted((o for o in outcomes if o.status != "complete"), key=lambda o: o.name))
     return StudyResult(

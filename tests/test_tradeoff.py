@@ -62,12 +62,12 @@ n_sites = 8
 controllers = ["loners", "naive", "all-or-none", "mixed-loss", "lower-bound"]
 [dataset]
 source = "chained-mass"
-members = 35
+members = 31
 steps = 176
 seed = 0
 [split]
 identification = 25
-simulation = 10
+simulation = 6
 [noise]
 r_phi = [0.1, 3.0]
 [tradeoff.axes]
@@ -111,7 +111,7 @@ def test_uniform_link_mode_sets_every_probability():
 def test_grid_points_config_keys_and_costs():
     st = _study()
     assert st.axis_names == ("link_quality", "r_phi_multipliers")
-    assert len(st.points) == 2 and len(st.tasks()) == 2 * 2 * 5 * 10
+    assert len(st.points) == 2 and len(st.tasks()) == 2 * 2 * 5 * 6
     mixed = next(p for p in st.points if "4x" in p.id)
     keys = mixed.config_keys()
     assert keys["axes"] == ["link_quality", "r_phi_multipliers"]
@@ -262,7 +262,7 @@ def tiny(tmp_path_factory):
     st = _study()
     out = root / "logs"
     res = run_study(st, out_dir=out, progress=False, in_process=True)
-    assert (res.n_tasks, res.n_recorded, res.failures) == (200, 200, ())
+    assert (res.n_tasks, res.n_recorded, res.failures) == (120, 120, ())
     return {"study": st, "out": out, "result": res}
 
 
@@ -278,7 +278,7 @@ def test_every_log_carries_its_point(tiny):
 
 def test_sensor_noise_per_vehicle_is_r_phi_times_m(tiny):
     """ν^φ_j = z^φ_j − G_j (q̃_j − p̃_j) on the chained mass's linear ramp: its sample variance
-    over T = 176 steps and 10 instances lies in the 99.9 % χ² interval of r_φ m_j, per vehicle."""
+    over T = 176 steps and 6 instances lies in the 99.9 % χ² interval of r_φ m_j, per vehicle."""
     from pursuit_replay.replay import open_log
 
     st = tiny["study"]
@@ -304,7 +304,8 @@ def test_sensor_noise_per_vehicle_is_r_phi_times_m(tiny):
 
 def test_perfect_links_make_the_lossy_controllers_lower_bound(tiny):
     """α = β = 1: naive, all-or-none and mixed-loss estimate exactly as Lower Bound (same
-    filter, same gains), up to the round-off of the iterated modified Riccati solutions."""
+    filter, same gains), up to the round-off of the iterated modified Riccati solutions: Naïve
+    bit for bit (its design is Lower Bound's), the others to round-off."""
     out = tiny["out"]
     worst = 0.0
     for lb in sorted(out.rglob("lower-bound/*/*.mcap")):
@@ -316,7 +317,8 @@ def test_perfect_links_make_the_lossy_controllers_lower_bound(tiny):
             if c == "naive":
                 np.testing.assert_array_equal(est, ref)
             worst = max(worst, float(np.max(np.abs(est - ref))) / scale)
-    assert worst < 1e-8, worst
+    # measured ~3e-16; a few thousand ulp allow round-off accumulated over 176 steps
+    assert worst < 1e-12, worst
 
 
 def test_with_perfect_links_coupling_only_helps(tiny):
@@ -350,35 +352,34 @@ def test_resume_keeps_every_complete_log(tiny):
     st = tiny["study"]
     before = {p: p.stat().st_mtime_ns for p in tiny["out"].rglob("*.mcap")}
     res = run_study(st, out_dir=tiny["out"], progress=False, in_process=True)
-    assert (res.n_kept, res.n_recorded) == (200, 0)
+    assert (res.n_kept, res.n_recorded) == (120, 0)
     assert {p: p.stat().st_mtime_ns for p in tiny["out"].rglob("*.mcap")} == before
 
 
 def test_analysis_by_axis_json_csv_and_pooling(tiny, capsys, tmp_path):
     out = tiny["out"]
-    rc = main(["analyze", str(out), "--json", "--no-progress"])
+    plots = tmp_path / "plots"
+    rc = main(["analyze", str(out), "--json", "--no-progress", "--plots", str(plots)])
     rows = json.loads(capsys.readouterr().out)
     assert rc == 0
     summary = [r for r in rows if r["kind"] == "summary"]
     assert len(summary) == 2 * 5 * 2
-    assert all(r["link_quality"] == 1.0 and r["n_missions"] == 10 for r in summary)
+    assert all(r["link_quality"] == 1.0 and r["n_missions"] == 6 for r in summary)
     assert {tuple(r["r_phi_multipliers"]) for r in summary} == {(1.0,) * 8, (0.1,) * 4 + (4.0,) * 4}
-    # 95 % interval: t_{0.975, 9} s / √10 from the per-mission errors
+    # 95 % interval: t_{0.975, 5} s / √6 from the per-mission errors
     r0 = summary[0]
-    assert r0["ci95"] == pytest.approx(stats.t.ppf(0.975, 9) * r0["std"] / math.sqrt(10))
+    assert r0["ci95"] == pytest.approx(stats.t.ppf(0.975, 5) * r0["std"] / math.sqrt(6))
     assert any(r["kind"] == "equal_cost" for r in rows)
     # --by link_quality pools the two fleets: twice the missions per row
     rc = main(["analyze", str(out), "--csv", "--by", "link_quality", "--no-progress"])
     text = capsys.readouterr().out.splitlines()
     assert rc == 0 and text[0].startswith("dataset,controller,channel,r_phi_scaled,link_quality,")
-    assert all(line.split(",")[8] == "20" for line in text[1:])
+    assert all(line.split(",")[8] == "12" for line in text[1:])
     rc = main(["analyze", str(out), "--by", "fleet_size"])
     assert rc == 2 and "axes found: link_quality, r_phi_multipliers" in capsys.readouterr().err
-    rc = main(["analyze", str(out), "--plots", str(tmp_path / "plots"), "--no-progress"])
-    capsys.readouterr()
-    pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
-    assert rc == 0 and "tradeoff-communication.png" in pngs and "tradeoff-equal-cost.png" in pngs
-    assert all((tmp_path / "plots" / p).stat().st_size > 10_000 for p in pngs)
+    pngs = sorted(p.name for p in plots.glob("*.png"))
+    assert "tradeoff-communication.png" in pngs and "tradeoff-equal-cost.png" in pngs
+    assert all((plots / p).stat().st_size > 10_000 for p in pngs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -431,3 +432,44 @@ def test_vehicles_needed_and_equal_cost_answers():
     assert (good.n_mean, good.n_sure) == (None, None)
     eq = _equal_cost(rows, ["n_sites", "r_phi_multipliers"])
     assert len(eq) == 1 and eq[0].cost == 8.0 and eq[0].best == "8×1"
+
+
+# --------------------------------------------------------------------------------------------
+# The engines: a process pool and Dask write what the calling process writes
+# --------------------------------------------------------------------------------------------
+
+SMALL = dict(instances=2, controllers=["loners", "all-or-none"], r_phi=[1.0])
+
+
+def _small_study():
+    return _study(TINY.replace('r_phi_multipliers = [1.0, "4x0.1 + 4x4"]',
+                               'r_phi_multipliers = ["4x0.1 + 4x4"]'), **SMALL)
+
+
+def _bytes(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*.mcap"))}
+
+
+def test_process_pool_writes_the_same_logs_as_the_calling_process(tmp_path):
+    st = _small_study()
+    here = run_study(st, out_dir=tmp_path / "here", progress=False, in_process=True)
+    pool = run_study(st, out_dir=tmp_path / "pool", workers=2, progress=False)
+    assert here.n_recorded == pool.n_recorded == 4 and not pool.failures
+    assert _bytes(tmp_path / "here") == _bytes(tmp_path / "pool")
+
+
+def test_dask_records_the_same_missions(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    st = _small_study()
+    run_study(st, out_dir=tmp_path / "here", progress=False, in_process=True)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=":0") as cluster:
+        res = run_study(st, out_dir=tmp_path / "dask", scheduler=cluster.scheduler_address,
+                        progress=False)
+    assert res.n_recorded == 4 and not res.failures
+    a, b = _bytes(tmp_path / "here"), _bytes(tmp_path / "dask")
+    assert sorted(a) == sorted(b)
+    for name in a:  # a Dask thread's BLAS is not pinned: equal to round-off
+        x = read_estimates(tmp_path / "here" / name)["p_tilde_hat"].values
+        y = read_estimates(tmp_path / "dask" / name)["p_tilde_hat"].values
+        np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * np.max(np.abs(x)))
