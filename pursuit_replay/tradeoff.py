@@ -741,7 +741,7 @@ def communication_map(analysis: StudyAnalysis, path: str | os.PathLike, *, dpi: 
     """Heat map of the value of communication over (sensor noise × link quality).
 
     Colour: Loners' error − the best lossy coupled controller's (blue: communicating pays);
-    black line: where it is zero (contourpy, through matplotlib's ``contour``); crosses: the
+    black line: where it is zero (contourpy on (log10 Rφ, q), bilinear); crosses: the
     crossover noise level of each link quality; dots: cells beyond the 95 % intervals.
     """
     from .figures import _new_figure, _save
@@ -768,7 +768,12 @@ def communication_map(analysis: StudyAnalysis, path: str | os.PathLike, *, dpi: 
         mesh = ax.pcolormesh(_log_edges(rs), _lin_edges(qs), B, cmap="RdBu", vmin=-lim, vmax=lim,
                              shading="flat")
         if qs.size > 1 and rs.size > 1 and np.isfinite(B).all() and (B.min() < 0 < B.max()):
-            ax.contour(rs, qs, B, levels=[0.0], colors="k", linewidths=1.6)
+            # the zero line, bilinear in (log10 Rφ, q) like the crossings on each row
+            import contourpy
+
+            gen = contourpy.contour_generator(np.log10(rs), qs, B)
+            for line in gen.lines(0.0):
+                ax.plot(10 ** line[:, 0], line[:, 1], color="k", lw=1.6)
         for i, q in enumerate(qs):
             ok = np.isfinite(B[i])
             for rstar, _ in _crossings(rs[ok], B[i, ok]):
