@@ -297,6 +297,9 @@ class MissionSpec:
     burst_length : float or None
         Mean loss-burst length of the recipe's Gilbert–Elliott channel, in steps; used by the
         ``GE`` channel only.
+    r_phi_multipliers : tuple of float or None
+        A heterogeneous fleet (§7): vehicle j's sensors draw with variance ``r_phi · m_j``, so
+        ``R_φ = diag(r_phi · m_j)``; ``r_phi`` stays the base level. None: identical sensors.
     """
 
     channel: ChannelName
@@ -308,6 +311,7 @@ class MissionSpec:
     q_q: float = 0.01
     seed: int = 0
     burst_length: float | None = None
+    r_phi_multipliers: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.channel not in _CHANNELS:
@@ -326,6 +330,12 @@ class MissionSpec:
         object.__setattr__(self, "seed", _check_seed(self.seed))
         if self.burst_length is not None:
             object.__setattr__(self, "burst_length", float(self.burst_length))
+        if self.r_phi_multipliers is not None:
+            m = tuple(float(v) for v in np.ravel(self.r_phi_multipliers))
+            if not m or not all(np.isfinite(v) and v > 0 for v in m):
+                raise PursuitError(f"r_phi_multipliers={list(m)} must be finite numbers > 0, one "
+                                   "per vehicle")
+            object.__setattr__(self, "r_phi_multipliers", m)
 
     @classmethod
     def for_scenario(
@@ -340,12 +350,17 @@ class MissionSpec:
         q_q: float = 0.01,
         seed: int,
         burst_length: float | None = None,
+        r_phi_multipliers: Any = None,
     ) -> MissionSpec:
         """A spec whose Rφ is given in Φ²; ``r_phi_scaled`` follows from the scenario's
         mean(|G|)."""
         return cls(channel=channel, alpha=alpha, beta=beta, r_phi=r_phi,
                    r_phi_scaled=float(r_phi) / scenario.mean_abs_G**2, r_q=r_q, q_q=q_q,
-                   seed=seed, burst_length=burst_length)
+                   seed=seed, burst_length=burst_length, r_phi_multipliers=r_phi_multipliers)
+
+    def r_phi_vector(self, n_sites: int) -> float | np.ndarray:
+        """The true R_φ the sensors draw with: the scalar ``r_phi``, or ``(N,)`` per vehicle."""
+        return _per_vehicle_r_phi(self.r_phi, self.r_phi_multipliers, n_sites)
 
     @property
     def channel_burst_length(self) -> float | None:
@@ -364,6 +379,9 @@ class MissionSpec:
             "r_q": self.r_q,
             "q_q": self.q_q,
             "seeds": mission_seeds(self.seed),
+            # only a heterogeneous fleet's logs carry the key (ordinary logs are unchanged)
+            **({} if self.r_phi_multipliers is None
+               else {"r_phi_multipliers": list(self.r_phi_multipliers)}),
         }
 
 
@@ -485,8 +503,23 @@ def run_mission(
         spec.channel, n_sites=n, seed=streams[3], alpha=alpha_v, beta=beta_v,
         burst_length=spec.channel_burst_length,
     )
-    return _fly(scenario, design, chan, streams, config, spec.r_phi, spec.r_q, spec.q_q,
-                recorder, record_field)
+    return _fly(scenario, design, chan, streams, config, spec.r_phi_vector(n), spec.r_q,
+                spec.q_q, recorder, record_field)
+
+
+def _per_vehicle_r_phi(
+    r_phi: float, multipliers: Sequence[float] | np.ndarray | None, n: int
+) -> float | np.ndarray:
+    """The true R_φ the sensors draw from: ``r_phi`` (all vehicles) or ``r_phi · m_j`` (N,)."""
+    if multipliers is None:
+        return r_phi
+    m = np.asarray(multipliers, dtype=float)
+    if m.shape != (n,) or not np.all(np.isfinite(m) & (m > 0)):
+        raise PursuitError(
+            f"r_phi_multipliers must hold {n} finite numbers > 0 (one per vehicle), got "
+            f"{np.asarray(multipliers).tolist()}"
+        )
+    return float(r_phi) * m
 
 
 def _fly(
@@ -495,7 +528,7 @@ def _fly(
     chan: Any,
     streams: list[np.random.SeedSequence],
     config: dict[str, Any],
-    r_phi: float,
+    r_phi: float | np.ndarray,
     r_q: float,
     q_q: float,
     recorder: Any,
@@ -505,7 +538,7 @@ def _fly(
     fleet = design.fleet
     k = fleet.vehicle.order
     nu_phi = np.random.default_rng(streams[0]).standard_normal((t_steps, n))
-    nu_phi *= np.sqrt(r_phi)
+    nu_phi *= np.sqrt(r_phi)  # r_phi: a float, or (N,) per vehicle (broadcast over sites)
     nu_q = np.random.default_rng(streams[1]).standard_normal((t_steps, n))
     nu_q *= np.sqrt(r_q)
     w_q = np.random.default_rng(streams[2]).standard_normal((t_steps, n * k))
