@@ -579,7 +579,7 @@ def scan_mcap(
     w = _Walker(p, buf, topics, limits)
     truncated = False
     try:
-        end = w.records(buf, len(MAGIC), len(buf))
+        w.records(buf, len(MAGIC), len(buf))
     except _Cut:
         if whole:
             raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None
@@ -591,7 +591,6 @@ def scan_mcap(
             truncated = True  # the data end read, the summary or footer cut
         else:
             _check_summary_crc(p, buf)
-            del end
     messages: dict[int, tuple[np.ndarray, list[memoryview]]] = {}
     order: dict[int, np.ndarray] = {}
     for cid, b in w.buckets.items():

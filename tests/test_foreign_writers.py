@@ -11,6 +11,7 @@ the original itself is held against independent implementations in ``test_replay
 
 from __future__ import annotations
 
+import functools
 import json
 import warnings
 from pathlib import Path
@@ -75,10 +76,10 @@ def sources(tmp_path_factory) -> dict[str, Path]:
     return {"golden": GOLDEN, "fresh": fresh}
 
 
-def quiet_open(path: Path):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ForeignTopicWarning)
-        return open_log(path)
+@functools.lru_cache(maxsize=None)
+def original_analysis(path: Path, reader: str):
+    """The original's analysis, computed once per file and reader."""
+    return analyze_logs([path], reader=reader)
 
 
 def info_json(path: Path, capsys) -> tuple[dict, str]:
@@ -115,7 +116,7 @@ def assert_same_log(path: Path, original: Path, capsys, *, foreign: tuple[str, .
     assert set(got.ignored_topics) == set(foreign)
 
     for reader in ("fast", "replay"):
-        a, b = analyze_logs([path], reader=reader), analyze_logs([original], reader=reader)
+        a, b = analyze_logs([path], reader=reader), original_analysis(original, reader)
         assert not a.left_out and not b.left_out
         xrt.assert_identical(a.errors.drop_vars("path"), b.errors.drop_vars("path"))
         xrt.assert_identical(a.summary, b.summary)
