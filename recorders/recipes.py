@@ -21,6 +21,10 @@ A recipe, with every key (all but ``[dataset] source`` have per-dataset defaults
     n_sites = 8                      # N
     controllers = ["non-reacting", "loners", "naive", "all-or-none", "lower-bound", "exact"]
     record_field = false             # also record the optional /field topic
+    start_time = 2014-06-01T00:00:00Z  # UTC time of step 0 (log times); default: the ensemble's
+                                     # first time where its file has dates, else none
+    geo_origin = { lat = 24.9, lon = 121.9 }  # lat/lon of x = y = 0 (km grids); default: the
+                                     # ensemble file's lon/lat where it has them, else none
 
     [dataset]
     source = "chained-mass"          # chained-mass | double-gyre | kuroshio-front | path.nc / path.zarr
@@ -102,6 +106,8 @@ __all__ = [
     "NoiseSpec",
     "Recipe",
     "MissionTask",
+    "noise_label",
+    "mission_count",
     "builtin_recipes",
     "load_recipe",
     "parse_recipe",
@@ -112,6 +118,8 @@ __all__ = [
     "parse_name_list",
     "parse_float_list",
     "controller_channel",
+    "mission_time_origin",
+    "mission_geo_origin",
 ]
 
 DatasetName = Literal["chained-mass", "double-gyre", "kuroshio-front"]
@@ -143,6 +151,9 @@ CONTROLLER_CHANNEL: dict[str, str] = {
     "exact": "PC",
     "mixed-loss": "lossy",
 }
+
+#: the most noise levels a log grid may ask for (each is a full set of missions)
+MAX_GRID_POINTS = 1_000_000
 
 _PAPER_R_PHI = {"min": 0.01, "max": 100.0, "n": 9, "include": (0.82,)}
 
@@ -288,6 +299,11 @@ class Recipe:
     description: str = ""
     #: vehicle speed limit |u| ≤ u_max per step (length units; None: none), the paper's P2 umax
     vehicle_u_max: float | None = None
+    #: UTC time of step 0 as canonical ISO-8601 text (``...Z``), or None (see
+    #: :func:`mission_time_origin`)
+    start_time: str | None = None
+    #: (lat, lon) in degrees of the dataset's x = y = 0, or None (see :func:`mission_geo_origin`)
+    geo_origin: tuple[float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The recipe as plain JSON-able values (for hashing and for the log's configuration)."""
@@ -311,11 +327,21 @@ class MissionTask:
 
     @property
     def filename(self) -> str:
-        """Stable relative path of the task's log."""
+        """Stable relative path of the task's log.
+
+        The noise level is written exactly (4 significant digits when they are exact, else
+        the 6 a recipe keeps, :func:`log_grid`), so two tasks never share a file.
+        """
         return (
-            f"{self.dataset}/{self.controller}/rphi-{self.r_phi_scaled:.4g}/"
+            f"{self.dataset}/{self.controller}/rphi-{noise_label(self.r_phi_scaled)}/"
             f"instance-{self.instance:03d}.mcap"
         )
+
+
+def noise_label(r_phi_scaled: float) -> str:
+    """Rφ/mean(|G|)² as written in a log's path: ``0.82``, ``0.82004``, ``0.0316228``."""
+    short = f"{r_phi_scaled:.4g}"
+    return short if float(short) == float(r_phi_scaled) else repr(float(r_phi_scaled))
 
 
 def _plain(obj: Any) -> Any:
@@ -383,7 +409,7 @@ def load_recipe(source: str | os.PathLike[str]) -> Recipe:
 _TOP_KEYS = (
     "name", "description", "seed", "common_random_numbers", "n_sites", "controllers",
     "record_field", "dataset", "split", "projector", "identification", "channel", "noise",
-    "vehicles",
+    "vehicles", "start_time", "geo_origin",
 )
 _SECTION_KEYS: dict[str, tuple[str, ...]] = {
     "dataset": ("source", "members", "steps", "seed", "variable", "depth", "options"),
@@ -614,6 +640,13 @@ def _r_phi(value: Any, faults: _Faults) -> tuple[float, ...]:
                 f"numbers, got {value!r}"
             )
             return ()
+        if n > MAX_GRID_POINTS:
+            faults.add(f"{where}: n = {n} noise levels is more than {MAX_GRID_POINTS:,}")
+            return ()
+        if not all(math.isfinite(v) for v in (lo, hi, *include)):
+            faults.add(f"{where}: min, max and include must be finite, got min={lo}, max={hi}, "
+                       f"include={include}")
+            return ()
         if not (0 < lo < hi) or n < 2:
             faults.add(f"{where}: a log grid needs 0 < min < max and n ≥ 2, got min={lo}, "
                        f"max={hi}, n={n}")
@@ -795,6 +828,10 @@ def parse_recipe(
     if isinstance(name, str) and (any(c in name for c in "/\\") or name in (".", "..")):
         faults.add(f"top-level 'name' {name!r} names a folder of the logs: no slashes")
         name = default_name
+    elif isinstance(name, str) and any(ord(c) < 32 or ord(c) == 127 for c in name):
+        faults.add(f"top-level 'name' {name!r} names a folder of the logs: no control "
+                   "characters (NUL, newline, ...)")
+        name = default_name
     description = data.get("description", "")
     if not isinstance(description, str):
         faults.add(f"top-level 'description' must be a string, got {description!r}")
@@ -942,13 +979,105 @@ def parse_recipe(
     vh = _get_table(data, "vehicles", faults, _SECTION_KEYS["vehicles"])
     vehicle_u_max = _get_float(vh, "u_max", "vehicles", None, faults, positive=True)
 
+    start_time = _start_time(data.get("start_time"), faults)
+    geo_origin = _geo_origin(data.get("geo_origin"), faults)
+
     faults.raise_if_any()
     return Recipe(
         name=name, origin=origin, dataset=dataset, split=split, n_sites=n_sites,
         projector=projector, identification=identification, controllers=tuple(controllers),
         channel=channel, noise=noise, seed=seed, common_random_numbers=crn,
         record_field=record_field, description=description, vehicle_u_max=vehicle_u_max,
+        start_time=start_time, geo_origin=geo_origin,
     )
+
+
+def _geo_origin(value: Any, faults: _Faults) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    ok = isinstance(value, dict) and set(value) == {"lat", "lon"} and all(
+        not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        for v in value.values())
+    if not ok or not (-90 <= value["lat"] <= 90 and -180 <= value["lon"] <= 360):
+        faults.add(f"top-level 'geo_origin' must be {{ lat = DEG, lon = DEG }} (the latitude and "
+                   f"longitude of x = y = 0), got {value!r}")
+        return None
+    return (float(value["lat"]), float(value["lon"]))
+
+
+#: Earth radius of the loader's equirectangular projection (km)
+_EARTH_RADIUS_KM = 6371.0088  # IUGG mean radius (recorders.ensembles.loader)
+
+
+def mission_geo_origin(recipe: Recipe, ensemble_attrs: Mapping[str, Any], *,
+                       length_units: str, extent_y: float | None = None) -> dict[str, Any]:
+    """``{"geo_origin": {lat, lon, lat0}}`` for a mission's configuration, or ``{}``.
+
+    From the recipe's ``geo_origin`` (``lat0`` then the middle latitude of ``extent_y`` km north
+    of it), else from a CF ensemble file's lon/lat (the loader's ``lat_origin``, ``lon_origin``,
+    ``lat0``). Only grids in km are geo-referenced.
+    """
+    if str(length_units).strip().lower() != "km":
+        return {}
+    if recipe.geo_origin is not None:
+        lat, lon = recipe.geo_origin
+        lat0 = lat + (math.degrees(0.5 * extent_y / _EARTH_RADIUS_KM) if extent_y else 0.0)
+        return {"geo_origin": {"lat": lat, "lon": lon, "lat0": lat0}}
+    try:
+        lat, lon, lat0 = (float(ensemble_attrs[k]) for k in ("lat_origin", "lon_origin", "lat0"))
+    except (KeyError, TypeError, ValueError):
+        return {}
+    return {"geo_origin": {"lat": lat, "lon": lon, "lat0": lat0}}
+
+
+def _canonical_utc(ns: int) -> str:
+    from datetime import datetime, timedelta, timezone
+
+    seconds, rest = divmod(int(ns), 1_000_000_000)
+    when = datetime(1970, 1, 1, tzinfo=timezone.utc) + timedelta(seconds=seconds,
+                                                                 microseconds=rest // 1000)
+    frac = f".{when.microsecond:06d}" if when.microsecond else ""
+    return when.strftime("%Y-%m-%dT%H:%M:%S") + frac + "Z"
+
+
+def _start_time(value: Any, faults: _Faults) -> str | None:
+    """The top-level ``start_time`` (a TOML date-time or ISO-8601 text, with an offset)."""
+    from pursuit_replay.schema import parse_start_time
+
+    if value is None:
+        return None
+    try:
+        return _canonical_utc(parse_start_time(value))
+    except ValueError as exc:
+        faults.add(f"top-level 'start_time': {exc}")
+        return None
+
+
+#: Seconds per unit of an ensemble's ``time_units`` (units not listed: no real time, 1).
+_TIME_UNIT_S = {"s": 1.0, "sec": 1.0, "seconds": 1.0, "min": 60.0, "minutes": 60.0,
+                "h": 3600.0, "hours": 3600.0, "d": 86400.0, "days": 86400.0}
+
+
+def mission_time_origin(recipe: Recipe, ensemble_attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """``start_time`` and ``time_unit_s`` for a mission's configuration (its log times).
+
+    The recipe's ``start_time`` wins; otherwise the ensemble's first time where its file gives
+    dates (the loader's ``time_origin`` attribute of a CF ensemble with a time axis); otherwise
+    None. ``time_unit_s`` converts the dataset's ``time_units`` (``dt_s`` is in them) to
+    seconds; 1 for a non-dimensional time.
+    """
+    from pursuit_replay.schema import parse_start_time
+
+    start = recipe.start_time
+    origin = ensemble_attrs.get("time_origin")
+    if start is None and isinstance(origin, str):
+        try:
+            start = _canonical_utc(parse_start_time(origin if origin[-1:].isalpha() or "+" in origin[10:]
+                                                    else origin + "Z"))
+        except (ValueError, IndexError):  # a numeric description of an unusual calendar
+            start = None
+    unit = _TIME_UNIT_S.get(str(ensemble_attrs.get("time_units", "")).strip().lower(), 1.0)
+    return {"start_time": start, "time_unit_s": unit}
 
 
 def _freeze(value: Any) -> Any:
@@ -1083,6 +1212,12 @@ def mission_seed(
         key.append(zlib.crc32(f"{r_phi_scaled:.6g}".encode()))
     state = np.random.SeedSequence(int(seed), spawn_key=tuple(key)).generate_state(2, np.uint32)
     return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
+
+
+def mission_count(recipe: Recipe) -> int:
+    """``len(expand(recipe))``, without building the tasks."""
+    return (len(recipe.noise.r_phi_scaled) * len(recipe.controllers)
+            * len(recipe.split.simulation))
 
 
 def expand(recipe: Recipe) -> list[MissionTask]:

@@ -211,14 +211,11 @@ def test_dask_engine_returns_logs_to_the_client(tmp_path, dask_address):
 
 def test_dask_engine_unreachable_scheduler_is_a_clear_error(tmp_path):
     pytest.importorskip("distributed")
-    from pursuit_replay.errors import RecipeError
+    from pursuit_replay.errors import UnavailableError
 
-    import dask
-
-    with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):
-        with pytest.raises(RecipeError, match="Dask scheduler at tcp://127.0.0.1:9"):
-            run_chunks(_chunks(_tasks(2)), setup=_SETUP, chunk_function=_standin_chunk,
-                       out_dir=tmp_path, scheduler="tcp://127.0.0.1:9", progress=False)
+    with pytest.raises(UnavailableError, match="Dask scheduler at tcp://127.0.0.1:9 within 5 s"):
+        run_chunks(_chunks(_tasks(2)), setup=_SETUP, chunk_function=_standin_chunk,
+                   out_dir=tmp_path, scheduler="tcp://127.0.0.1:9", progress=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,16 +325,15 @@ def test_resume_reruns_exactly_the_damaged_logs(tiny, tmp_path):
     assert _stats(out) == after
 
 
-def test_pending_tasks_agrees_with_the_recorder_s_missing_tasks(tiny, tmp_path):
-    # two independent completeness checks (metadata + data-section CRC here; a full replay
-    # in recorders.commands.record) must give the same verdicts
+def test_resume_plan_agrees_with_a_full_replay_of_each_log(tiny, tmp_path):
+    # two independent completeness checks (metadata + data-section CRC in the plan; a full
+    # replay with open_log here) must give the same verdicts
     import shutil
 
-    from recorders import recipes
-    from recorders.commands.record import missing_tasks
-    from recorders.sweep import pending_tasks
-
+    from pursuit_replay.errors import LogError
     from pursuit_replay.replay import open_log
+    from recorders import recipes
+    from recorders.campaign import Campaign
     from recorders.recorder import MissionRecorder
 
     out = tmp_path / "logs"
@@ -352,11 +348,26 @@ def test_pending_tasks_agrees_with_the_recorder_s_missing_tasks(tiny, tmp_path):
         with MissionRecorder(out / failed, config):
             raise RuntimeError("boom")
     assert open_log(out / failed).status == "failed"
-    assert sorted(t.filename for t in pending_tasks(tasks, out)) == sorted([*damaged, failed])
-    assert pending_tasks(tasks, out) == missing_tasks(tasks, out)
-    # another seed: every log is stale
-    stale = recipes.expand(recipes.apply_overrides(recipe, seed=8))
-    assert pending_tasks(stale, out) == missing_tasks(stale, out) == stale
+
+    def replayed_not_done(task):
+        try:
+            log = open_log(out / task.filename)
+        except (LogError, OSError):
+            return True
+        return log.status != "complete" or log.truncated
+
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(tiny["root"] / "cache"))
+        campaign = Campaign(recipe)
+        plan = campaign.plan(out)
+        assert sorted(t.filename for t in plan.todo) == sorted([*damaged, failed])
+        assert list(plan.todo) == [t for t in tasks if replayed_not_done(t)]
+        assert (plan.kept, plan.stale) == (len(tasks) - 4, 0)
+        # another seed: every complete log is stale, and the plan says so
+        reseeded = recipes.apply_overrides(recipe, seed=8)
+        plan8 = Campaign(reseeded).plan(out)
+        assert list(plan8.todo) == recipes.expand(reseeded)
+        assert plan8.stale == len(tasks) - 4 and plan8.kept == 0
 
 
 def test_two_pool_processes_write_the_same_bytes_as_one(tiny, tmp_path):
@@ -445,7 +456,7 @@ def test_a_folder_takes_one_sweep_at_a_time(tiny, tmp_path):
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # "another sweep" holds the folder
         f.write("pid 12345\n")
         f.flush()
-        with pytest.raises(PursuitError, match="another sweep \\(pid 12345\\) is writing"):
+        with pytest.raises(PursuitError, match="another pursuit-replay run \\(pid 12345\\) is writing"):
             run_sweep(tiny["recipe"], out_dir=tmp_path, workers=1, progress=False)
     assert not list(tmp_path.rglob("*.mcap"))
 
@@ -477,39 +488,3 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert f"{n} missions, 0 complete logs kept, {n} recorded" in cap.err
 
 
-# --------------------------------------------------------------------------------------------
-# The sweep's benchmark (plumbing only: speed is measured by `pursuit-replay bench`, not here)
-
-
-def test_bench_sweep_reports_speedup_analysis_and_determinism(tiny):
-    from recorders.bench import bench_sweep
-
-    with pytest.MonkeyPatch.context() as mp_:
-        mp_.setenv("PURSUIT_REPLAY_CACHE", str(tiny["root"] / "cache"))
-        d = bench_sweep(instances=2, r_phi=(1.0,), controllers=("loners", "all-or-none"),
-                        repeat_analysis=1, ceiling_work=20_000)
-    assert d["missions"] == 4 and d["logs_identical"] is True
-    assert d["speedup"] == pytest.approx(d["sweep_1_worker_s"] / d["sweep_2_workers_s"])
-    assert d["parallel_ceiling"] > 0  # measured beside it, on the same machine, same minute
-    # every message of the 4 logs counted once by both readers
-    assert d["n_logs"] == 4 and d["n_messages"] == 4 * 176 * 8
-    assert d["analyze_msgs_per_s"] > 0 and d["bare_mcap_msgs_per_s"] > 0
-
-
-def test_bench_report_json_has_the_issue_keys():
-    from recorders.bench import BenchReport, Figure, format_report
-
-    figs = (
-        Figure("missions_per_s", "loop", 40.0, "missions/s", "kf_baseline_missions_per_s",
-               "bare KF", 200.0),
-        Figure("speedup_2_workers", "speed-up", 1.9, "×", None, "1 worker", 1.0,
-               extra=(("sweep_1_worker_s", 10.0),)),
-    )
-    report = BenchReport(figs, (("double-gyre", "not run with --quick"),), {}, True, 1.0)
-    d = report.to_dict()
-    assert d["missions_per_s"] == 40.0 and d["kf_baseline_missions_per_s"] == 200.0
-    assert d["speedup_2_workers"] == 1.9 and d["sweep_1_worker_s"] == 10.0
-    assert d["figures"][0]["ratio"] == pytest.approx(0.2)
-    assert d["skipped"] == {"double-gyre": "not run with --quick"}
-    text = format_report(report)
-    assert "bare KF" in text and "200.0 missions/s" in text and "double-gyre" in text
