@@ -142,6 +142,8 @@ def _replay(files: list[Path]) -> int:
 
 def run(*, quick: bool = False) -> dict[str, Any]:
     """Measure the figures of the module docstring; JSON-able, each beside its baseline."""
+    from benchmarks import figure
+
     n_logs, repeat = (6, 2) if quick else (40, 3)
     with tempfile.TemporaryDirectory(prefix="bench_read_") as tmp:
         files = make_logs(Path(tmp), n_logs)
@@ -167,15 +169,13 @@ def run(*, quick: bool = False) -> dict[str, Any]:
         "replay_goal_ratio": 1.0,
         "mcap_stream_msgs_per_s": n / t_stream,
         "figures": [
-            {"key": "analyze_msgs_per_s", "value": an["analyze_msgs_per_s"], "unit": "msgs/s",
-             "baseline_key": "bare_mcap_msgs_per_s", "baseline": bare,
-             "ratio": an["ratio"], "target": "≥ 4× bare"},
-            {"key": "replay_msgs_per_s", "value": replay, "unit": "msgs/s",
-             "baseline_key": "bare_mcap_msgs_per_s", "baseline": bare,
-             "ratio": replay / bare, "target": "≥ 1× bare"},
-            {"key": "mcap_stream_msgs_per_s", "value": n / t_stream, "unit": "msgs/s",
-             "baseline_key": "bare_mcap_msgs_per_s", "baseline": bare,
-             "ratio": n / t_stream / bare, "target": "(context: mcap's StreamReader, no JSON)"},
+            figure("analyze_msgs_per_s", "analysis (Fig. 10 table), one process", an["analyze_msgs_per_s"],
+                   "msgs/s", "mcap read + json.loads", bare, target="≥ 4× bare"),
+            figure("replay_msgs_per_s", "replay into xarray (open_log, every topic)", replay, "msgs/s",
+                   "mcap read + json.loads", bare, target="≥ 1× bare"),
+            figure("mcap_stream_msgs_per_s", "mcap StreamReader, every record, no JSON",
+                   n / t_stream, "msgs/s", "mcap read + json.loads", bare,
+                   note="context for the scan core's own parser (pursuit_replay.scan)"),
         ],
     }
 
