@@ -32,7 +32,7 @@ from pursuit_replay import schema
 from pursuit_replay.analysis import analyze_logs, read_log_arrays
 from pursuit_replay.cli import main
 from pursuit_replay.replay import ForeignTopicWarning, open_log
-from pursuit_replay.rerun_export import WORLD, export_rrd
+from pursuit_replay.rerun_export import export_rrd
 from recorders.synthetic import record_synthetic_mission
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
@@ -180,21 +180,20 @@ def test_export_of_reencoded_logs_draws_the_same(sources, tmp_path):
     from rerun.chunk import RrdReader
 
     def columns(rrd: Path) -> dict:
+        """Every per-step row of every entity, by entity then step (row ids left out)."""
         out: dict = {}
-        for entity in (f"{WORLD}/vehicles", f"{WORLD}/vehicles/trails", f"{WORLD}/fp/estimate",
-                       f"{WORLD}/fp/true", "/series/error/site0"):
-            rows = []
-            for c in RrdReader(rrd).stream().filter(content=entity, is_static=False).to_chunks():
-                b = c.to_record_batch()
-                if b.schema.metadata[b"rerun:entity_path"].decode() != entity:
-                    continue
-                names = [n for n in b.schema.names if "RowId" not in n and "row_id" not in n]
-                steps = b.column("step").to_pylist()
-                cols = {n: b.column(n).to_pylist() for n in names}
-                rows += [(steps[i], {n: cols[n][i] for n in names}) for i in range(len(steps))]
-            rows.sort(key=lambda r: r[0])
-            out[entity] = rows
-            assert rows, entity
+        for c in RrdReader(rrd).stream().to_chunks():
+            b = c.to_record_batch()
+            if "step" not in b.schema.names:
+                continue
+            entity = b.schema.metadata[b"rerun:entity_path"].decode()
+            names = [n for n in b.schema.names if "rowid" not in n.lower().replace("_", "")]
+            cols = {n: b.column(n).to_pylist() for n in names}
+            out.setdefault(entity, []).extend(
+                (cols["step"][i], {n: cols[n][i] for n in names}) for i in range(b.num_rows))
+        for rows in out.values():
+            rows.sort(key=lambda r: (r[0], repr(r[1])))
+        assert sum(len(r) for r in out.values()) > 100
         return out
 
     (tmp_path / "orig").mkdir()

@@ -390,7 +390,7 @@ MALFORMED = {
     "dt-zero": (dict(config={"dt_s": 0}), r"dt_s = an integer \(0\) must be > 0"),
     "dt-negative": (dict(config={"dt_s": -0.5}), r"dt_s = a number \(-0.5\) must be > 0"),
     "n-steps-zero": (dict(config={"n_steps": 0}), r"n_steps = an integer \(0\) must be at least 1"),
-    "start-time-bad": (dict(config={"start_time": "yesterday"}), r"start_time = .* must be an ISO-8601"),
+    "start-time-bad": (dict(config={"start_time": "yesterday"}), r"start_time = a string \('yesterday'\).*ISO-8601"),
     "schema-version-newer": (dict(config={"schema_version": "999"}), r"the mission metadata has schema version '999'"),
     # mission status
     "steps-many": (dict(status={"steps_recorded": "many"}), r"mission_status steps_recorded = a string \('many'\)"),
