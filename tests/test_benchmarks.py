@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_every_benchmark_exposes_run_quick_keyword_only():
     areas = benchmarks.discover()
-    assert {"mission", "log", "ident", "projector", "double_gyre", "sweep"} <= set(areas)
+    assert {"mission", "log", "ident", "projector", "gyre", "sweep"} <= set(areas)
     for area in areas:
         mod = importlib.import_module(f"benchmarks.bench_{area}")
         sig = inspect.signature(mod.run)
