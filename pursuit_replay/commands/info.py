@@ -11,23 +11,17 @@ import argparse
 import math
 from typing import Any
 
+from .. import schema
+
 __all__ = ["HELP", "add_arguments", "run", "log_summary", "format_summary"]
 
 HELP = "Show what a mission log holds: topics, counts, time range, configuration, status."
 
-_SUMMARY_KEYS = (
-    "dataset",
-    "instance",
-    "controller",
-    "channel",
-    "n_sites",
-    "n_steps",
-    "dt_s",
-    "r_phi",
-    "r_phi_scaled",
+#: the configuration keys summarised first: the contract's required keys (the schema version is
+#: printed with the file), then the noise and seeds
+_SUMMARY_KEYS = tuple(k for k in schema.REQUIRED_CONFIG if k != "schema_version") + (
     "r_q",
     "q_q",
-    "identification_rms",
     "seeds",
     "package_version",
 )
