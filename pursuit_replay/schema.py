@@ -262,6 +262,9 @@ OPTIONAL_CONFIG_FIELDS: dict[str, str] = {
     "geo_origin": "where the map is geo-referenced: {lat, lon, lat0} in degrees, the latitude and "
     "longitude of x = y = 0 with x east and y north in km on an equirectangular projection "
     "about latitude lat0 (Earth radius 6371.0088 km); absent for a dataset without geography",
+    "recipe_sha256": "SHA-256 (hex) of the producing recipe's content, less the choice of "
+    "controllers, noise levels, instances and seed (what a resume compares)",
+    "model_sha256": "SHA-256 (hex) of the model.npz attachment (models, gains, channel, split)",
 }
 
 #: Optional configuration keys of a deployment trade-off study (``pursuit-replay tradeoff``):
@@ -493,6 +496,14 @@ def _rule_start_time(v: Any) -> str | None:
     return None
 
 
+def _rule_sha256(v: Any) -> str | None:
+    if v is None:
+        return None
+    if not (isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)):
+        return "must be 64 lower-case hexadecimal digits (a SHA-256), or null"
+    return None
+
+
 def _rule_geo_origin(v: Any) -> str | None:
     if v is None:
         return None
@@ -532,6 +543,8 @@ CONFIG_RULES: dict[str, Any] = {
     "start_time": _rule_start_time,
     "time_unit_s": _rule_number(strict=True, nullable=True),
     "geo_origin": _rule_geo_origin,
+    "recipe_sha256": _rule_sha256,
+    "model_sha256": _rule_sha256,
 }
 
 

@@ -391,6 +391,9 @@ MALFORMED = {
     "dt-negative": (dict(config={"dt_s": -0.5}), r"dt_s = a number \(-0.5\) must be > 0"),
     "n-steps-zero": (dict(config={"n_steps": 0}), r"n_steps = an integer \(0\) must be at least 1"),
     "start-time-bad": (dict(config={"start_time": "yesterday"}), r"start_time = a string \('yesterday'\).*ISO-8601"),
+    "geo-origin-north-of-the-pole": (dict(config={"geo_origin": {"lat": 91.0, "lon": 0.0, "lat0": 0.0}}),
+                                     r"geo_origin = an object .*\(latitudes in \[-90, 90\]"),
+    "recipe-sha-short": (dict(config={"recipe_sha256": "abc"}), r"recipe_sha256 = a string \('abc'\) must be 64 lower-case hexadecimal"),
     "schema-version-newer": (dict(config={"schema_version": "999"}), r"the mission metadata has schema version '999'"),
     # mission status
     "steps-many": (dict(status={"steps_recorded": "many"}), r"mission_status steps_recorded = a string \('many'\)"),
