@@ -109,7 +109,10 @@ def run(args: argparse.Namespace) -> int:
     print()
     print("Next:")
     for cmd, what in (
-        (f"rerun {rel(exported.path)}", "review the mission in the Rerun viewer"),
+        (f"pursuit-replay view {rel(exported.path)}",
+         "review the mission in the Rerun viewer (native with a display, else the web viewer)"),
+        (f"pursuit-replay export {rel(log_path)} -o mission.foxglove.mcap",
+         "the same mission for Foxglove (well-known schemas, with a layout file)"),
         (f"pursuit-replay info {rel(log_path)}", "what one log holds"),
         (f"pursuit-replay analyze {rel(logs)} --plots DIR", "the table again (--json, --csv)"),
         ("pursuit-replay sweep chained-mass double-gyre kuroshio-front",
