@@ -44,7 +44,7 @@ import os
 import sys
 import time
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -173,7 +173,9 @@ def recipe_sha256(recipe: Recipe) -> str:
     d = recipe.to_dict()
     for k in _SELECTION_FIELDS:
         d.pop(k, None)
-    d["noise"] = {k: v for k, v in d["noise"].items() if k != "r_phi_scaled"}
+    # an absent heterogeneous fleet leaves the hash of every ordinary recipe as it was
+    d["noise"] = {k: v for k, v in d["noise"].items()
+                  if k != "r_phi_scaled" and not (k == "r_phi_multipliers" and v is None)}
     d["split"] = {k: v for k, v in d["split"].items() if k != "simulation"}
     blob = json.dumps(d, sort_keys=True, default=str, allow_nan=True).encode()
     return hashlib.sha256(blob).hexdigest()
@@ -343,6 +345,10 @@ class Campaign:
         (see :func:`recorders.scenarios.build_scenarios`).
     scenarios : ScenarioSet, optional
         An already built scenario set of this recipe.
+    config : mapping, optional
+        Static keys added to every log's configuration (JSON-able values; a study's point, for
+        instance), and compared like the others when resuming: a log whose value differs is
+        stale. They may not replace the content hashes.
 
     Examples
     --------
@@ -358,12 +364,21 @@ class Campaign:
         progress: bool = False,
         ensemble: Any = None,
         scenarios: ScenarioSet | None = None,
+        config: Mapping[str, Any] | None = None,
     ) -> None:
         from . import recipes as _recipes
 
         if not isinstance(recipe, _recipes.Recipe):
             raise RecipeError(f"Campaign takes a Recipe, got {type(recipe).__name__}; load one "
                               "with recorders.load_recipe")
+        static = dict(config or {})
+        clash = sorted(set(static) & {"recipe_sha256", "model_sha256"})
+        if clash:
+            raise RecipeError(f"Campaign config may not set {', '.join(clash)}")
+        try:  # as the log will hold them (and as resume reads them back)
+            self.static_config: dict[str, Any] = json.loads(json.dumps(static, allow_nan=False))
+        except (TypeError, ValueError) as exc:
+            raise RecipeError(f"Campaign config must be JSON-able: {exc}") from None
         self.recipe = recipe
         self._tasks: tuple[MissionTask, ...] | None = None
         self.recipe_sha256 = recipe_sha256(recipe)
@@ -420,6 +435,7 @@ class Campaign:
             q_q=r.noise.q_q,
             seed=task.seed,
             burst_length=r.channel.burst_length,
+            r_phi_multipliers=r.noise.r_phi_multipliers,
         )
 
     def design(self, controller: str, r_phi_scaled: float) -> ControllerDesign:
@@ -432,13 +448,18 @@ class Campaign:
 
             r = self.recipe
             sset = self.scenario_set()
+            r_phi: Any = sset.r_phi(r_phi_scaled)
+            if r.noise.r_phi_multipliers is not None:  # R_φ = diag(r_φ · m_j)
+                import numpy as np
+
+                r_phi = r_phi * np.asarray(r.noise.r_phi_multipliers, float)
             d = self._designs[key] = design_controller(
                 controller,  # type: ignore[arg-type]
                 model=sset.model,
                 local_model=sset.local_model,
                 exact=sset.exact,
                 G=sset.G,
-                r_phi=sset.r_phi(r_phi_scaled),
+                r_phi=r_phi,
                 r_q=r.noise.r_q,
                 q_q=r.noise.q_q,
                 alpha=list(r.channel.alpha),
@@ -467,7 +488,7 @@ class Campaign:
         """The campaign's content keys of a task's configuration record, and the mission's
         real time origin and geo-reference (the same for every task of the recipe)."""
         return {"recipe_sha256": self.recipe_sha256, "model_sha256": self.attachment(task)[1],
-                **self._origin_config(task)}
+                **self._origin_config(task), **self.static_config}
 
     def _origin_config(self, task: MissionTask) -> dict[str, Any]:
         """``start_time``/``time_unit_s`` (log times) and ``geo_origin``: from the recipe, else
@@ -556,6 +577,7 @@ class Campaign:
             ("beta", _same_vector(cfg.get("beta"),
                                   [float(v) for v in probability_vector("beta", r.channel.beta, n)])),
             ("recipe_sha256", cfg.get("recipe_sha256") == self.recipe_sha256),
+            *((k, k in cfg and cfg[k] == v) for k, v in self.static_config.items()),
         )
         for name, ok in checks:
             if not ok:

@@ -415,7 +415,10 @@ def mission_config(
     missing = set(schema.CONFIG_FIELDS) - set(cfg)
     if missing:  # the schema grew a key this producer does not know
         raise PursuitError(f"mission config lacks schema keys {sorted(missing)}")
-    return {k: cfg[k] for k in schema.CONFIG_FIELDS}
+    out = {k: cfg[k] for k in schema.CONFIG_FIELDS}
+    if "r_phi_multipliers" in cfg:  # a heterogeneous fleet's optional key
+        out["r_phi_multipliers"] = cfg["r_phi_multipliers"]
+    return out
 
 
 def _model_arrays(obj: Any, prefix: str) -> dict[str, np.ndarray]:
@@ -448,6 +451,8 @@ def mission_attachments(
     arrays["channel_beta"] = np.asarray(spec.beta, float)
     if spec.burst_length is not None:
         arrays["channel_burst_length"] = np.asarray(spec.burst_length, float)
+    if spec.r_phi_multipliers is not None:
+        arrays["r_phi_multipliers"] = np.asarray(spec.r_phi_multipliers, float)
     arrays["identification_members"] = np.asarray(scenario.identification_members, np.int64)
     arrays["excluded_members"] = np.asarray(scenario.excluded_members, np.int64)
     arrays["identification_rms"] = np.asarray(scenario.identification_rms, float)

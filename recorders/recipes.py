@@ -268,11 +268,17 @@ class ChannelSpec:
 
 @dataclass(frozen=True)
 class NoiseSpec:
-    """Noise levels: Rφ/mean(|G|)² values (sorted, unique), Rq and Qq (§6.2.2)."""
+    """Noise levels: Rφ/mean(|G|)² values (sorted, unique), Rq and Qq (§6.2.2).
+
+    ``r_phi_multipliers`` makes the fleet heterogeneous (§7): vehicle j's sensor noise is
+    ``Rφ · m_j``, so ``R_φ = diag(Rφ · m_j)`` in the sensors, the filter and the designs, Rφ
+    being the noise level of the task; ``None`` (the default): identical sensors.
+    """
 
     r_phi_scaled: tuple[float, ...]
     r_q: float = 0.01
     q_q: float = 0.01
+    r_phi_multipliers: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -418,7 +424,7 @@ _SECTION_KEYS: dict[str, tuple[str, ...]] = {
                   "excursion_z"),
     "identification": ("order", "future", "past", "weighting", "prefilter"),
     "channel": ("alpha", "beta", "lossy", "burst_length"),
-    "noise": ("r_phi", "r_q", "q_q"),
+    "noise": ("r_phi", "r_q", "q_q", "r_phi_multipliers"),
     "vehicles": ("u_max",),
 }
 _GRID_KEYS = ("min", "max", "n", "include")
@@ -763,6 +769,11 @@ def parse_recipe(
     if not isinstance(data, Mapping):
         faults.add("a recipe must be a TOML table")
         faults.raise_if_any()
+    if "tradeoff" in data:
+        name = origin.split(":", 1)[1] if origin.startswith("builtin:") else origin
+        raise RecipeError(f"{origin}: is a deployment trade-off study (it has a [tradeoff] "
+                          f"table), not a recipe; run it with `pursuit-replay tradeoff {name} "
+                          "--out DIR`")
     _check_keys(data, _TOP_KEYS, None, faults)
 
     # --- dataset ------------------------------------------------------------------------
@@ -973,6 +984,7 @@ def parse_recipe(
         r_phi_scaled=r_phi,
         r_q=_get_float(nz, "r_q", "noise", 0.01, faults, nonnegative=True),
         q_q=_get_float(nz, "q_q", "noise", 0.01, faults, nonnegative=True),
+        r_phi_multipliers=_r_phi_multipliers(nz.get("r_phi_multipliers"), n_sites, faults),
     )
 
     # --- vehicles -----------------------------------------------------------------------
@@ -990,6 +1002,26 @@ def parse_recipe(
         record_field=record_field, description=description, vehicle_u_max=vehicle_u_max,
         start_time=start_time, geo_origin=geo_origin,
     )
+
+
+def _r_phi_multipliers(value: Any, n_sites: int, faults: _Faults) -> tuple[float, ...] | None:
+    """``[noise] r_phi_multipliers``: one finite multiplier > 0 per vehicle, or absent."""
+    if value is None:
+        return None
+    where = "'r_phi_multipliers' in [noise]"
+    if not isinstance(value, list) or not value:
+        faults.add(f"{where} must be a list of {n_sites} numbers (one per vehicle), got {value!r}")
+        return None
+    bad = [v for v in value if isinstance(v, bool) or not isinstance(v, (int, float))
+           or not (math.isfinite(v) and v > 0)]
+    if bad:
+        faults.add(f"{where}: {bad[0]!r} is not a finite multiplier > 0")
+        return None
+    if len(value) != n_sites:
+        faults.add(f"{where} has {len(value)} values but n_sites = {n_sites}; give one "
+                   "multiplier per vehicle")
+        return None
+    return tuple(float(v) for v in value)
 
 
 def _geo_origin(value: Any, faults: _Faults) -> tuple[float, float] | None:

@@ -65,7 +65,7 @@ import re
 import time
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
 
@@ -79,6 +79,7 @@ from .recipes import (
     builtin_recipes,
     controller_channel,
     mission_seed,
+    noise_label,
     parse_recipe,
 )
 
@@ -309,8 +310,10 @@ class StudyTask:
 
     @property
     def filename(self) -> str:
-        return (f"{self.point}/{self.dataset}/{self.controller}/rphi-{self.r_phi_scaled:.4g}/"
-                f"instance-{self.instance:03d}.mcap")
+        """The log's path: the point's folder, then the sweep's layout
+        (:attr:`recorders.recipes.MissionTask.filename`), so no two tasks share a file."""
+        return (f"{self.point}/{self.dataset}/{self.controller}/"
+                f"rphi-{noise_label(self.r_phi_scaled)}/instance-{self.instance:03d}.mcap")
 
 
 @dataclass(frozen=True)
@@ -572,21 +575,23 @@ def _point(
     if "burst_length" in values:
         chan["burst_length"] = float(values["burst_length"])
     d["channel"] = chan
+    multipliers: tuple[float, ...] | None = None
+    if isinstance(mix, tuple):
+        multipliers = mix
+    elif mix is not None:
+        multipliers = (float(mix),) * n
+    noise = dict(d.get("noise", {}))
     if "r_q" in values:
-        noise = dict(d.get("noise", {}))
         noise["r_q"] = float(values["r_q"])
-        d["noise"] = noise
+    if multipliers is not None and len(multipliers) == n:  # (a wrong length is a fault above)
+        noise["r_phi_multipliers"] = list(multipliers)
+    d["noise"] = noise
     try:
         recipe = parse_recipe(d, origin=where, base_dir=base_dir)
         recipe = apply_overrides(recipe, **overrides)
     except RecipeError as exc:
         faults += list(getattr(exc, "faults", None) or (str(exc).split(": ", 1)[-1],))
         recipe = None  # type: ignore[assignment]
-    multipliers: tuple[float, ...] | None = None
-    if isinstance(mix, tuple):
-        multipliers = mix
-    elif mix is not None:
-        multipliers = (float(mix),) * n
     cost = None
     if sensor_cost is not None or vehicle_cost:
         known = dict(sensor_cost or ())
@@ -654,29 +659,12 @@ def check_front_capacity(sset: Any, *, r_cells: float = _P3B_R_CELLS) -> str | N
             f"its shortest) holds at most {cap} sites")
 
 
-def _build_scenarios(study: Study, *, instances: Mapping[str, Sequence[int]] | None,
-                     progress: bool) -> dict[str, Any]:
-    """One ScenarioSet per distinct scenario key (points differing only in links, sensors or
-    noise share one); keyed by point id."""
-    from .scenarios import build_scenarios, scenario_key
-
-    by_key: dict[str, Any] = {}
-    out: dict[str, Any] = {}
-    for p in study.points:
-        key = scenario_key(p.recipe)
-        if key not in by_key:
-            need = sorted({k for q in study.points if scenario_key(q.recipe) == key
-                           for k in (instances or {}).get(q.id, ())})
-            by_key[key] = build_scenarios(p.recipe, instances=need, progress=progress)
-        out[p.id] = by_key[key]
-    return out
-
-
-def _preflight(study: Study, scenarios: Mapping[str, Any]) -> None:
+def _preflight(study: Study, state: _StudyState) -> None:
+    """Refuse the study, before any mission runs, when a front cannot hold a point's sites."""
     faults: list[str] = []
     seen: set[int] = set()
     for p in study.points:
-        sset = scenarios[p.id]
+        sset = state.scenario_set(p)
         if id(sset) in seen:
             continue
         seen.add(id(sset))
@@ -691,140 +679,78 @@ def _preflight(study: Study, scenarios: Mapping[str, Any]) -> None:
 
 
 # ------------------------------------------------------------------------------------------
-# Recording one mission of a point
+# The points' campaigns
 # ------------------------------------------------------------------------------------------
 
 
-@dataclass
 class _StudyState:
-    """A worker's state: the study, one ScenarioSet per point (shared by equal keys), designs."""
+    """A process's view of a study: one :class:`~recorders.campaign.Campaign` per point (its
+    recipe, its study keys as static configuration), points with equal scenario keys sharing
+    one ScenarioSet (they differ only in links, sensors or noise)."""
 
-    study: Study
-    scenarios: dict[str, Any] = field(default_factory=dict)
-    designs: dict[tuple[Any, ...], Any] = field(default_factory=dict)
-    missions: dict[tuple[int, int], Any] = field(default_factory=dict)
+    def __init__(self, study: Study, scenarios: Mapping[str, Any] | None = None, *,
+                 progress: bool = False) -> None:
+        self.study = study
+        self._ssets: dict[str, Any] = dict(scenarios or {})  # by scenario key
+        self._keys: dict[str, str] = {}
+        self._campaigns: dict[str, Any] = {}
+        self._progress = bool(progress)
+
+    def scenario_key(self, point: StudyPoint) -> str:
+        key = self._keys.get(point.id)
+        if key is None:
+            from .scenarios import scenario_key
+
+            key = self._keys[point.id] = scenario_key(point.recipe)
+        return key
 
     def scenario_set(self, point: StudyPoint) -> Any:
-        sset = self.scenarios.get(point.id)
+        """The point's ScenarioSet (built, or loaded from the on-disk cache, once per key)."""
+        key = self.scenario_key(point)
+        sset = self._ssets.get(key)
         if sset is None:
-            from .scenarios import build_scenarios, scenario_key
+            from .scenarios import build_scenarios
 
-            key = scenario_key(point.recipe)
-            for other in self.study.points:
-                if other.id in self.scenarios and scenario_key(other.recipe) == key:
-                    sset = self.scenarios[other.id]
-                    break
-            if sset is None:
-                sset = build_scenarios(point.recipe, instances=(), progress=False)
-            self.scenarios[point.id] = sset
+            sset = self._ssets[key] = build_scenarios(point.recipe, instances=(),
+                                                      progress=self._progress)
         return sset
+
+    def scenario_sets(self) -> dict[str, Any]:
+        return dict(self._ssets)
+
+    def campaign(self, point_id: str) -> Any:
+        """The point's Campaign: every log it writes carries the point's study keys."""
+        c = self._campaigns.get(point_id)
+        if c is None:
+            from .campaign import Campaign
+
+            point = self.study.point(point_id)
+            c = self._campaigns[point_id] = Campaign(
+                point.recipe, scenarios=self.scenario_set(point), config=point.config_keys())
+        return c
 
 
 def _study_setup(study: Study, scenarios: Mapping[str, Any] | None = None) -> _StudyState:
-    return _StudyState(study, dict(scenarios or {}))
-
-
-def _design(state: _StudyState, point: StudyPoint, sset: Any, controller: str,
-            r_phi_scaled: float) -> tuple[Any, bytes]:
-    key = (point.id, controller, float(r_phi_scaled))
-    got = state.designs.get(key)
-    if got is not None:
-        return got
-    from pursuit_replay import schema
-
-    from .controllers import design_controller
-    from .mission import mission_attachments
-    from .recorder import npz_bytes
-    from .vehicles import integrator_vehicle
-
-    r = point.recipe
-    r_phi = sset.r_phi(r_phi_scaled)
-    r_vec: Any = r_phi if point.r_phi_multipliers is None else (
-        r_phi * np.asarray(point.r_phi_multipliers, float))
-    design = design_controller(
-        controller, model=sset.model, local_model=sset.local_model, exact=sset.exact, G=sset.G,
-        r_phi=r_vec, r_q=r.noise.r_q, q_q=r.noise.q_q, alpha=list(r.channel.alpha),
-        beta=list(r.channel.beta),
-        vehicles=integrator_vehicle(q_q=r.noise.q_q, r_q=r.noise.r_q, umax=r.vehicle_u_max),
-    )
-    scenario = sset.scenario(r.split.simulation[0])
-    arrays: dict[str, Any] = {}
-    for name, atts in mission_attachments(scenario, design).items():
-        if name == schema.MODEL_ATTACHMENT:
-            arrays.update({k.replace(".", "_"): v for k, v in atts.items()})
-    arrays["channel_alpha"] = np.asarray(r.channel.alpha, float)
-    arrays["channel_beta"] = np.asarray(r.channel.beta, float)
-    if r.channel.burst_length is not None:
-        arrays["channel_burst_length"] = np.asarray(r.channel.burst_length, float)
-    if point.r_phi_multipliers is not None:
-        arrays["r_phi_multipliers"] = np.asarray(point.r_phi_multipliers, float)
-    arrays["identification_members"] = np.asarray(sset.identification_members, np.int64)
-    arrays["excluded_members"] = np.asarray(sset.excluded_members, np.int64)
-    arrays["identification_rms"] = np.asarray(sset.identification_rms, float)
-    arrays["mean_abs_G"] = np.asarray(sset.mean_abs_G, float)
-    got = (design, npz_bytes(schema.MODEL_ATTACHMENT, arrays))
-    state.designs[key] = got
-    return got
+    """Worker setup (:class:`recorders.sweep.WorkerSetup`): the study's campaigns, made lazily."""
+    return _StudyState(study, scenarios)
 
 
 def record_study_task(task: StudyTask, state: _StudyState, out_dir: str | os.PathLike[str]) -> Path:
     """Fly one mission of a study point and record it to ``out_dir / task.filename``.
 
-    The point's recipe gives α, β, R_q, the burst length and N; its multipliers give the
-    per-vehicle R_φ = r_φ · m_j of the sensors and of the design. A mission that raises leaves a
-    closed log with status ``failed``, and the exception propagates.
+    The point's recipe gives α, β, R_q, the burst length, N and the per-vehicle R_φ = r_φ · m_j
+    of the sensors and of the design (:meth:`recorders.campaign.Campaign.record`). A mission
+    that raises leaves a closed log with status ``failed``, and the exception propagates.
     """
-    from pursuit_replay import schema
-
-    from .mission import mission_config, run_mission
-    from .recorder import MissionRecorder
-
-    point = state.study.point(task.point)
-    r = point.recipe
-    sset = state.scenario_set(point)
-    mkey = (id(sset), int(task.instance))
-    scenario = state.missions.get(mkey)
-    if scenario is None:
-        scenario = state.missions[mkey] = sset.scenario(task.instance)
-    design, npz = _design(state, point, sset, task.controller, task.r_phi_scaled)
-    r_phi = sset.r_phi(task.r_phi_scaled)
-    config = mission_config(
-        scenario, design, channel=task.channel, alpha=list(r.channel.alpha),
-        beta=list(r.channel.beta), r_phi=r_phi, r_q=r.noise.r_q, q_q=r.noise.q_q, seed=task.seed,
-    )
-    config["r_phi_scaled"] = float(task.r_phi_scaled)
-    config.update(point.config_keys())
-    record_field = bool(r.record_field and scenario.field_snapshot is not None)
-    path = Path(out_dir) / task.filename
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with MissionRecorder(path, config, attachments={schema.MODEL_ATTACHMENT: npz},
-                         field_topic=record_field) as rec:
-        run_mission(
-            scenario, design, channel=task.channel, alpha=list(r.channel.alpha),
-            beta=list(r.channel.beta), r_phi=r_phi, r_q=r.noise.r_q, q_q=r.noise.q_q,
-            seed=task.seed, recorder=rec, record_field=record_field,
-            burst_length=r.channel.burst_length if task.channel == "GE" else None,
-            r_phi_multipliers=point.r_phi_multipliers,
-        )
+    path, _ = state.campaign(task.point).record(task, out_dir)
     return path
 
 
 def _study_chunk(state: _StudyState, tasks: Sequence[StudyTask], out_dir: Path) -> list[Any]:
-    """Record every mission of a chunk; one failure never stops the others."""
-    from .sweep import TaskOutcome, _failure_text
-
-    outcomes = []
-    who = f"pid:{os.getpid()}"
-    for task in tasks:
-        t0, c0 = time.perf_counter(), time.process_time()
-        try:
-            record_study_task(task, state, out_dir)
-        except Exception as exc:  # noqa: BLE001 - reported per task; its log says why
-            status, error = "failed", _failure_text(exc)
-        else:
-            status, error = "complete", None
-        outcomes.append(TaskOutcome(task.filename, status, error, time.perf_counter() - t0, who,
-                                    time.process_time() - c0))
+    """Record every mission of a chunk (one point and design): ``Campaign.run_tasks``."""
+    outcomes: list[Any] = []
+    for pid in dict.fromkeys(t.point for t in tasks):
+        outcomes += state.campaign(pid).run_tasks([t for t in tasks if t.point == pid], out_dir)
     return outcomes
 
 
@@ -835,7 +761,7 @@ def _study_chunk(state: _StudyState, tasks: Sequence[StudyTask], out_dir: Path) 
 
 @dataclass(frozen=True)
 class StudyResult:
-    """What :func:`run_study` did: missions kept, recorded and failed; the log folder."""
+    """What :func:`run_study` did: missions kept, recorded, stale and failed; the log folder."""
 
     out_dir: Path
     study: str
@@ -847,11 +773,14 @@ class StudyResult:
     workers: int
     scheduler: str | None
     elapsed_s: float
+    n_stale: int = 0
 
     def summary(self) -> str:
         where = f"Dask at {self.scheduler}" if self.scheduler else f"{self.workers} worker(s)"
+        stale = (f" ({self.n_stale} stale logs of another configuration rerecorded)"
+                 if self.n_stale else "")
         text = (f"tradeoff {self.study}: {self.n_points} points, {self.n_tasks} missions: "
-                f"{self.n_kept} already complete, {self.n_recorded} recorded, "
+                f"{self.n_kept} already complete, {self.n_recorded} recorded{stale}, "
                 f"{len(self.failures)} failed or lost, in {self.elapsed_s:.1f} s on {where}; logs "
                 f"in {self.out_dir}")
         for o in self.failures[:5]:
@@ -876,15 +805,19 @@ def run_study(
     progress: bool = True,
     in_process: bool = False,
 ) -> StudyResult:
-    """Record every mission of a study that has no complete log yet in ``out_dir``.
+    """Record every mission of a study that has no matching complete log yet in ``out_dir``.
 
-    The scenarios of every point are built first (or loaded from the on-disk cache) and the
-    front's capacity is checked (:func:`check_front_capacity`) — a point that fails refuses the
-    whole study before any mission runs. Then the missions without a complete log
-    (:func:`recorders.sweep.pending_tasks`) are batched per (point, controller, Rφ) design
-    (:func:`recorders.sweep.plan_chunks`) and run by :func:`recorders.sweep.run_chunks` on a
-    local process pool or a Dask scheduler, under the sweep's folder lock. Run it again to
-    resume.
+    Each point is a :class:`~recorders.campaign.Campaign` of its recipe, whose logs go to the
+    point's own folder (``out_dir / point id / …``) and carry the point's study keys. Under one
+    lock of ``out_dir`` (:func:`recorders.campaign.lock_folder`), the scenarios of every point
+    are built first (or loaded from the on-disk cache) and the front's capacity is checked
+    (:func:`check_front_capacity`) — a point that fails refuses the whole study before any
+    mission runs. Then each point's logs are checked by content
+    (:meth:`~recorders.campaign.Campaign.plan`: a log of another configuration — a recipe edit,
+    another point's keys — is stale), and the missions to record are batched per (point,
+    controller, Rφ) design (:func:`recorders.sweep.plan_chunks`) and run by
+    :func:`recorders.sweep.run_chunks` on a local process pool or a Dask scheduler. Run it
+    again to resume.
 
     Raises
     ------
@@ -892,26 +825,36 @@ def run_study(
         A front too short for a point's N, bad worker count, an unreachable scheduler.
     """
     from . import sweep
+    from .campaign import check_out_dir, lock_folder
 
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
         raise RecipeError(f"workers must be a positive integer, got {workers!r}")
     n_workers = 0 if scheduler is not None else (
         sweep.default_workers() if workers is None else int(workers))
-    out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(out_dir).resolve()
     if scheduler is None and not in_process:
         sweep.worker_context()
-    with sweep._folder_lock(out):
+    with lock_folder(out, command="tradeoff"):
+        state = _StudyState(study, progress=progress)
         tasks = study.tasks()
-        todo = sweep.pending_tasks(tasks, out, progress=progress)
+        # every point's scenarios, from the cache when they are there: the capacity check needs
+        # the references, and the pool's workers then only load the cache
+        _preflight(study, state)
+        by_point: dict[str, list[StudyTask]] = {}
+        for t in tasks:
+            by_point.setdefault(t.point, []).append(t)
+        todo: list[StudyTask] = []
+        n_kept = n_stale = 0
+        for pid, point_tasks in by_point.items():
+            plan = state.campaign(pid).plan(out, point_tasks, progress=progress)
+            todo += plan.todo
+            n_kept += plan.kept
+            n_stale += plan.stale
         need: dict[str, set[int]] = {}
         for t in todo:
             need.setdefault(t.point, set()).add(int(t.instance))
-        # every point's scenarios, from the cache when they are there: the capacity check needs
-        # the references, and the pool's workers then only load the cache
-        scenarios = _build_scenarios(study, instances={k: sorted(v) for k, v in need.items()},
-                                     progress=progress)
-        _preflight(study, scenarios)
+        for pid, ks in need.items():  # every instance's truth in the cache before workers start
+            state.campaign(pid).scenario_set(instances=sorted(ks))
         t0 = time.perf_counter()
         outcomes: list[Any] = []
         if todo:
@@ -923,10 +866,11 @@ def run_study(
             by_name = {t.filename: t for t in todo}
 
             def still_missing(c: Any) -> Any:
-                left = sweep.pending_tasks([by_name[n] for n in c.names], out)
+                left = state.campaign(c.key[0]).plan(out, [by_name[n] for n in c.names]).todo
                 return sweep.Chunk(c.key, tuple(left), tuple(t.filename for t in left)) if left else None
 
-            setup_args: tuple[Any, ...] = (study, scenarios) if in_process else (study,)
+            setup_args: tuple[Any, ...] = (
+                (study, state.scenario_sets()) if in_process else (study,))
             # in this process too, one BLAS thread: the pool's setting (its logs are then the
             # same bytes), and a threaded BLAS only slows matrices of this size down
             from threadpoolctl import threadpool_limits
@@ -946,7 +890,7 @@ def run_study(
     failures = tuple(sorted((o for o in outcomes if o.status != "complete"), key=lambda o: o.name))
     return StudyResult(
         out_dir=out, study=study.name, n_points=len(study.points), n_tasks=len(tasks),
-        n_kept=len(tasks) - len(todo), n_recorded=sum(o.status == "complete" for o in outcomes),
+        n_kept=n_kept, n_recorded=sum(o.status == "complete" for o in outcomes),
         failures=failures, workers=n_workers, scheduler=scheduler, elapsed_s=elapsed,
+        n_stale=n_stale,
     )
-

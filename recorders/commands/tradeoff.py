@@ -67,6 +67,10 @@ def run(args: argparse.Namespace) -> int:
         raise RecipeError(f"--workers must be a positive integer, got {args.workers}")
     if args.target is not None and not (args.target > 0):
         raise RecipeError(f"--target must be a normalised error > 0, got {args.target}")
+    if args.scheduler is not None:
+        from recorders.sweep import check_scheduler_address
+
+        args.scheduler = check_scheduler_address(args.scheduler)
     study = load_study(
         args.recipe, axes=axes, instances=args.instances,
         controllers=(_recipes.parse_name_list(args.controllers, option="--controllers")
