@@ -473,3 +473,81 @@ def test_dask_records_the_same_missions(tmp_path):
         x = read_estimates(tmp_path / "here" / name)["p_tilde_hat"].values
         y = read_estimates(tmp_path / "dask" / name)["p_tilde_hat"].values
         np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * np.max(np.abs(x)))
+
+
+# --------------------------------------------------------------------------------------------
+# Resume by content, and studies kept apart from recipes
+# --------------------------------------------------------------------------------------------
+
+
+def _plan_reasons(study, out):
+    from recorders.campaign import Campaign
+
+    reasons = {}
+    for p in study.points:
+        tasks = [t for t in study.tasks() if t.point == p.id]
+        plan = Campaign(p.recipe, config=p.config_keys()).plan(out, tasks)
+        reasons.update(plan.reasons)
+    return reasons
+
+
+def test_editing_the_base_recipe_under_the_same_axes_makes_the_logs_stale(tmp_path):
+    """Same axes, same points, same file names: a base-recipe edit (the vehicles' speed limit)
+    changes recipe_sha256, a cost-table edit changes the points' fleet_cost; either way every
+    log is stale and recorded again, and the unedited study then finds them stale in turn."""
+    out = tmp_path / "logs"
+    st = _small_study()
+    first = run_study(st, out_dir=out, progress=False, in_process=True)
+    assert (first.n_recorded, first.n_kept, first.n_stale) == (4, 0, 0)
+    names = sorted(t.filename for t in st.tasks())
+
+    edited = _study(TINY.replace('r_phi_multipliers = [1.0, "4x0.1 + 4x4"]',
+                                 'r_phi_multipliers = ["4x0.1 + 4x4"]')
+                    .replace("[noise]", "[vehicles]\nu_max = 50.0\n[noise]"), **SMALL)
+    assert sorted(t.filename for t in edited.tasks()) == names
+    assert _plan_reasons(edited, out) == {n: "recipe_sha256" for n in names}
+    again = run_study(edited, out_dir=out, progress=False, in_process=True)
+    assert (again.n_kept, again.n_stale, again.n_recorded, again.failures) == (0, 4, 4, ())
+    assert run_study(edited, out_dir=out, progress=False, in_process=True).n_kept == 4
+    assert _plan_reasons(st, out) == {n: "recipe_sha256" for n in names}
+
+    costly = _study(TINY.replace('r_phi_multipliers = [1.0, "4x0.1 + 4x4"]',
+                                 'r_phi_multipliers = ["4x0.1 + 4x4"]')
+                    .replace("[noise]", "[vehicles]\nu_max = 50.0\n[noise]")
+                    .replace("vehicle = 4.0", "vehicle = 5.0"), **SMALL)
+    assert costly.points[0].recipe == edited.points[0].recipe
+    assert _plan_reasons(costly, out) == {n: "fleet_cost" for n in names}
+
+
+def test_heterogeneous_fleet_is_part_of_the_recipe_and_its_hash():
+    from recorders.campaign import recipe_sha256
+
+    st = _study()
+    homo, mixed = sorted(st.points, key=lambda p: "4x" in p.id)
+    assert homo.recipe.noise.r_phi_multipliers == (1.0,) * 8 == homo.r_phi_multipliers
+    assert mixed.recipe.noise.r_phi_multipliers == (0.1,) * 4 + (4.0,) * 4
+    assert recipe_sha256(homo.recipe) != recipe_sha256(mixed.recipe)
+    doc = tomllib.loads(TINY.split("[tradeoff.axes]")[0])
+    plain = parse_recipe_doc(doc)
+    doc["noise"]["r_phi_multipliers"] = [1.0] * 7
+    with pytest.raises(RecipeError, match="has 7 values but n_sites = 8"):
+        parse_recipe_doc(doc)
+    doc["noise"]["r_phi_multipliers"] = [1.0] * 7 + [0.0]
+    with pytest.raises(RecipeError, match="not a finite multiplier > 0"):
+        parse_recipe_doc(doc)
+    assert plain.noise.r_phi_multipliers is None
+
+
+def parse_recipe_doc(doc):
+    from recorders.recipes import parse_recipe
+
+    return parse_recipe(doc, origin="tiny.toml")
+
+
+@pytest.mark.parametrize("command", ["record", "sweep"])
+def test_record_and_sweep_send_a_study_to_the_tradeoff_command(command, tmp_path, capsys):
+    rc = main([command, "tradeoff-chained-mass", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert "trade-off study" in err[0] and "pursuit-replay tradeoff tradeoff-chained-mass" in err[0]
+    assert not list((tmp_path).rglob("*.mcap"))
