@@ -38,13 +38,13 @@ def _best(fn: Any, repeat: int) -> float:
 
 def run(*, quick: bool = False) -> dict[str, Any]:
     """The figures, each with its baseline (milliseconds, best of several runs)."""
-    from recorders.bench_mission import build_bench_scenario
+    from benchmarks.bench_mission import bench_scenario
     from recorders.controllers import design_controller
-    from recorders.mission import run_mission
+    from recorders.mission import MissionSpec, run_mission
     from recorders.recipes import load_recipe
     from recorders.tradeoff import load_study
 
-    sc, _ = build_bench_scenario()
+    sc = bench_scenario()
     r_phi = 0.5 * sc.mean_abs_G**2
     m = np.array([0.1] * 4 + [4.0] * 4)
     kw = dict(model=sc.model, local_model=sc.local_model, G=sc.G)
@@ -56,8 +56,9 @@ def run(*, quick: bool = False) -> dict[str, Any]:
     d_hom, d_het = design(False), design(True)
 
     def mission(vec: bool) -> Any:
-        return run_mission(sc, d_het if vec else d_hom, channel="PC", alpha=1.0, beta=1.0,
-                           r_phi=r_phi, seed=3, r_phi_multipliers=m if vec else None)
+        spec = MissionSpec.for_scenario(sc, channel="PC", alpha=(1.0,) * 8, beta=(1.0,) * 8,
+                                        r_phi=r_phi, seed=3, r_phi_multipliers=m if vec else None)
+        return run_mission(sc, d_het if vec else d_hom, spec)
 
     out: dict[str, Any] = {}
     pairs = (("mission_heterogeneous_ms", lambda: mission(True)),

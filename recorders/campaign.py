@@ -18,8 +18,9 @@ a few lines:
   recorded configuration equals the task's in every field that changes a mission: dataset,
   instance, controller, channel, mission seed, α, β, Rφ/mean(|G|)², R_q, Q_q, the recipe's
   content hash (``recipe_sha256``), the hash of the models and the design (``model_sha256``, the
-  SHA-256 of the ``model.npz`` attachment), package and schema version. Other logs are
-  *stale* and are recorded again;
+  SHA-256 of the ``model.npz`` attachment), package and schema version, and the campaign's
+  static configuration keys (``Campaign(recipe, config=...)``, e.g. a trade-off study's point).
+  Other logs are *stale* and are recorded again;
 * :func:`lock_folder` — one advisory lock per output folder (``.pursuit-replay.lock``), for
   every command that writes logs there; released on any exit (the kernel drops an ``flock``
   when its process dies, so a dead process never leaves a stale lock);

@@ -62,6 +62,11 @@ A recipe, with every key (all but ``[dataset] source`` have per-dataset defaults
     r_phi = { min = 0.01, max = 100.0, n = 9, include = [0.82] }   # or a list; Rφ/mean(|G|)²
     r_q = 0.01
     q_q = 0.01
+    # r_phi_multipliers = [0.25, 0.25, 4, 4, 4, 4, 4, 4]   # a heterogeneous fleet (§7):
+    #                                  # vehicle j's sensor noise is Rφ · m_j, one m_j per vehicle
+
+A recipe holds no ``[tradeoff]`` table: a file with one is a deployment trade-off study
+(:mod:`recorders.tradeoff`, ``pursuit-replay tradeoff``), refused here in one line that says so.
 
 References
 ----------

@@ -5,9 +5,13 @@ of vehicles and frontal points along the feature, sensor quality against communi
 highly accurate sensors are available, it may not be necessary to set up communication at
 all"), cheap sensors in numbers against good ones, heterogeneous fleets. This module turns a
 recipe (:mod:`recorders.recipes`) plus a ``[tradeoff]`` table into a *study*: a grid of points,
-each an ordinary validated :class:`~recorders.recipes.Recipe` with the point's settings, whose
-missions (every controller × noise level Rφ/mean(|G|)² × held-out instance, §6.2.2) are
-recorded by the sweep machinery (:mod:`recorders.sweep`: process pool or Dask, resumable).
+each an ordinary validated :class:`~recorders.recipes.Recipe` with the point's settings (a
+heterogeneous fleet in its ``[noise] r_phi_multipliers``), whose missions (every controller ×
+noise level Rφ/mean(|G|)² × held-out instance, §6.2.2) are recorded by one
+:class:`~recorders.campaign.Campaign` per point, into the point's own sub-folder of the output
+folder, on the sweep machinery (:mod:`recorders.sweep`: process pool or Dask), under one lock
+of that folder, and resumed by content (a log is kept only when its configuration, the recipe's
+content hash, the design's hash and the point's keys, equals the task's).
 
 Axes (``[tradeoff.axes]`` in the TOML, or ``--axis NAME=v1,v2,…`` on the command line):
 
@@ -23,7 +27,8 @@ Axes (``[tradeoff.axes]`` in the TOML, or ``--axis NAME=v1,v2,…`` on the comma
     Mean loss-burst length (steps, ≥ 1) of the Gilbert–Elliott channel (``lossy = "GE"``).
 ``r_phi_multipliers``
     Per-vehicle sensor noise: vehicle j's R_φ is r_φ · m_j, with r_φ the recipe's noise level
-    (``R_φ = diag(r_φ m_j)`` in the filter, the controller designs and the sensors). A value is
+    (``R_φ = diag(r_φ m_j)`` in the filter, the controller designs and the sensors; the
+    point's recipe carries them as ``[noise] r_phi_multipliers``). A value is
     a number (every vehicle), a list of N numbers, or a string ``"2x0.25 + 6x4"``; a list fixes
     N when ``n_sites`` is not an axis.
 ``r_q``

@@ -551,3 +551,15 @@ def test_record_and_sweep_send_a_study_to_the_tradeoff_command(command, tmp_path
     assert rc == 2 and len(err) == 1, err
     assert "trade-off study" in err[0] and "pursuit-replay tradeoff tradeoff-chained-mass" in err[0]
     assert not list((tmp_path).rglob("*.mcap"))
+
+
+def test_a_campaigns_static_config_is_json_and_never_replaces_the_content_hashes():
+    from recorders.campaign import Campaign
+
+    recipe = _study().points[0].recipe
+    with pytest.raises(RecipeError, match="may not set model_sha256"):
+        Campaign(recipe, config={"model_sha256": "0" * 64})
+    with pytest.raises(RecipeError, match="JSON-able"):
+        Campaign(recipe, config={"fleet_cost": float("nan")})
+    c = Campaign(recipe, config={"axes": ("link_quality",), "fleet_cost": 40})
+    assert c.static_config == {"axes": ["link_quality"], "fleet_cost": 40}
