@@ -706,9 +706,14 @@ def test_double_gyre_ensemble_projects_when_available(tmp_path, monkeypatch):
     # exact at its vertices; between them the chord leaves the bilinear surface by O(h²))
     from scipy.interpolate import RegularGridInterpolator
 
+    # — where the whole contour family crossed (then, the slice being monotone, the median is
+    # the Φ-level's own crossing; where only some levels cross in the window, e.g. where the
+    # meander's slope is weak, the median is a neighbouring level's, up to one family step off)
     phi = ens["phi"].values.astype(float)
     x, y = ens["x"].values, ens["y"].values
     h = max(np.diff(x).max(), np.diff(y).max())
+    full = proj.n_crossing == pj.DEFAULT_N_LEVELS
+    assert full.mean() > 0.95
     worst = 0.0
     for i in range(phi.shape[0]):
         for t in range(phi.shape[1]):
@@ -718,7 +723,9 @@ def test_double_gyre_ensemble_projects_when_available(tmp_path, monkeypatch):
             g = np.hypot(
                 RegularGridInterpolator((y, x), gx)(pts), RegularGridInterpolator((y, x), gy)(pts)
             )
-            worst = max(worst, float(np.max(np.abs(v) / (g * h))))
+            d = np.abs(v) / (g * h)
+            if full[i, t].any():
+                worst = max(worst, float(np.max(d[full[i, t]])))
     assert worst < 0.1
 
 
