@@ -54,7 +54,11 @@ bifurcation): by :func:`linear_stability` on the Newton-continued branch, its gr
   region around the jet's eastern end): 0/8 members excluded by the projector, FP RMS 1.1–3.6
   grid cells per site (≥ 2 cells at 6 of 8), a spectral peak at 27.7 outputs (48× the power of
   the lowest frequency), coherence ≥ 0.99 between neighbouring sites and a phase lag growing by
-  15–21° per site from site 0 to site 7: a wave travelling downstream along the front.
+  15–21° per site from site 0 to site 7: a wave travelling downstream along the front. On the
+  study's 25 identification members (references over all 25): FP RMS 0.77–2.51 cells (≥ 2 at 5
+  of 8 sites), 4 of 25 members excluded by P5's jump rule (z = 10.5–14 against 10, all at the
+  middle site 3), the identified model's slowest poles complex with period 23.4 outputs, and
+  with PC weighting a break in the Hankel singular values after the second (paper Fig. 4).
 * ``regime = "stochastic-wind"`` — the earlier design, ``Ro = 0.001``, ``Re = 16`` (δ_I ≈
   0.032, just *below* the pitchfork), members started from the spun-up symmetric state and
   driven by red wind noise: each member's wind curl is ``F_m(y, t) = F(y) + (1/Ro) Σ_j a_mj(t)
