@@ -684,16 +684,9 @@ def test_options_and_errors():
 
 
 @pytest.mark.slow
-def test_double_gyre_ensemble_projects_when_available(tmp_path, monkeypatch):
-    ensembles = pytest.importorskip("recorders.ensembles")
-    try:
-        import recorders.ensembles.double_gyre as dg_module
-    except ImportError:
-        pytest.skip("recorders.ensembles.double_gyre not written yet")
-    dg = getattr(ensembles, "double_gyre", dg_module)
-    dg = getattr(
-        dg, "double_gyre", dg
-    )  # the package may export the function or just hold the module
+def test_double_gyre_ensemble_projects_onto_its_contours(tmp_path, monkeypatch):
+    from recorders.ensembles.double_gyre import double_gyre as dg
+
     monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(tmp_path))  # keep the user's cache untouched
     ens = dg(members=5, steps=20, seed=0)
     refs = pj.reference_frontal_points(ens, 8)
