@@ -1,0 +1,860 @@
+"""Batched closed-loop missions: the missions of one design advance together (§4.3–4.4, §6.1).
+
+A sweep of the paper's study (§6.2) flies many missions of one *design* — the same controller,
+channel model and noise level — on different held-out instances with different random streams.
+They share every matrix of eqs. (4)–(6) and of the controller, and differ only in their state.
+:func:`run_batch` advances ``B`` such missions together: the states are ``(B, n)`` arrays and each
+step is one set of NumPy calls for the whole batch, instead of one set per mission.
+
+What each mission computes is exactly what :func:`recorders.mission.run_mission` computes:
+
+* the random streams are the same Generators from the same seeds
+  (``SeedSequence(seed).spawn(4)``: ν^φ, ν^q, w_q and the channel, drawn whole per mission), so
+  the losses, noises and the instance are the mission's own whatever else is in the batch;
+* vehicles, sensors and channel follow the same element-wise arithmetic;
+* the filter (:class:`recorders.estimators.NetworkedKalmanFilter`, the Joseph-form time-varying
+  Kalman filter with correlated noise, per-vehicle dropouts and the Garone prior) is evaluated
+  with the same operations in the same order, each matrix product a stacked ``matmul`` whose
+  per-mission product is the same BLAS call as the single mission's (so it does not depend on
+  the batch size), the innovation solve one LAPACK ``dposv`` per mission, per-vehicle losses as
+  masks (a lost row is a zero row of ``H``, a unit diagonal of ``R``, a zero innovation), not
+  branches. A mission flown under losses or with the Garone prior therefore gives bit for bit the
+  numbers of :func:`~recorders.mission.run_mission`.
+
+One shortcut keeps lossless missions cheap: while a mission has lost no measurement and its
+filter assumes the sent command is applied (NC, PC, and any step of a lossy channel before the
+first loss), its covariance recursion does not depend on its data, so it is the same matrix
+``P(t)`` for every such mission of the batch. That recursion is computed once per step, by the
+single mission's own operations, and each mission only applies the resulting gains to its state,
+``x̂⁰ = A_C x̂⁻ + (M Σ⁻¹) ε``. This regroups one product (``M (Σ⁻¹ ε)`` in the single mission),
+so those missions agree with :func:`~recorders.mission.run_mission` to floating-point round-off
+(relative ~1e-13), still independently of the batch: a mission leaves the shared covariance at
+its first loss, by its own history only.
+
+Batch size and memory. A batch holds, per mission, its pre-drawn streams and outputs (about
+``14 · T · N`` floats: 160 kB for the chained mass) and, for missions off the shared covariance,
+``P`` and a few ``n × n`` temporaries. :func:`batch_size_for` picks the batch size that keeps
+this under a memory budget (default :data:`DEFAULT_MEMORY_BYTES`); ``batch_size`` sets it.
+
+References
+----------
+.. [1] Reed, B. and Hover, F. (2014). Oceanographic pursuit: Networked control of multiple
+   vehicles tracking dynamic ocean features. Methods in Oceanography 10, 21–43, §4.3–4.4, §6.1.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.linalg import lapack
+
+from pursuit_replay.errors import DesignError, PursuitError
+
+from .channels import ChannelName, make_channel, probability_vector
+from .controllers import ControllerDesign
+from .mission import MissionResult, Scenario, mission_config
+from .scenarios import BilinearField, ChainedMassField
+from .threads import single_threaded_blas
+
+__all__ = [
+    "DEFAULT_BATCH_SIZE",
+    "DEFAULT_MEMORY_BYTES",
+    "MissionSpec",
+    "BatchOutcome",
+    "batch_size_for",
+    "mission_bytes",
+    "run_batch",
+    "record_batch",
+]
+
+#: Missions per batch when neither ``batch_size`` nor a memory budget says otherwise: beyond
+#: ~64 the per-step NumPy overhead is already spread thin, and a sweep's chunks are ≤ 100.
+DEFAULT_BATCH_SIZE = 64
+#: Memory budget of one batch (bytes) for :func:`batch_size_for`.
+DEFAULT_MEMORY_BYTES = 256 * 1024 * 1024
+
+_dposv = lapack.dposv
+
+
+@dataclass(frozen=True)
+class MissionSpec:
+    """One mission of a batch: its held-out scenario, its seed and (to record) its log path."""
+
+    scenario: Scenario
+    seed: int
+    path: str | os.PathLike[str] | None = None
+    config: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What happened to one mission of :func:`record_batch`.
+
+    ``status`` is ``complete`` or ``failed`` (then ``error`` says why and the log, if any, is
+    closed with status failed).
+    """
+
+    path: Path
+    status: str
+    error: str | None = None
+    result: MissionResult | None = None
+
+
+def mission_bytes(n_steps: int, n_sites: int, n_states: int, *, own_covariance: bool) -> int:
+    """Bytes one mission holds in a batch (streams, outputs, and its covariance work space)."""
+    per_step = 16 * n_sites * 8 + n_sites * 2  # 16 float rows and 2 bool rows per step
+    cov = 10 * n_states * n_states * 8 if own_covariance else 0
+    return int(n_steps * per_step + cov + 4 * n_states * n_states * 8)
+
+
+def batch_size_for(
+    n_missions: int,
+    *,
+    n_steps: int,
+    n_sites: int,
+    n_states: int,
+    memory_bytes: int = DEFAULT_MEMORY_BYTES,
+    batch_size: int | None = None,
+) -> int:
+    """The batch size: ``batch_size`` if given, else the largest one within ``memory_bytes``
+    (at most :data:`DEFAULT_BATCH_SIZE` and ``n_missions``)."""
+    if batch_size is not None:
+        if isinstance(batch_size, bool) or int(batch_size) < 1:
+            raise PursuitError(f"batch_size must be a positive integer, got {batch_size!r}")
+        return max(1, min(int(batch_size), max(1, n_missions)))
+    per = mission_bytes(n_steps, n_sites, n_states, own_covariance=True)
+    fit = max(1, int(memory_bytes) // max(1, per))
+    return max(1, min(DEFAULT_BATCH_SIZE, fit, max(1, n_missions)))
+
+
+def _check_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise PursuitError(f"mission seed must be a non-negative int, got {seed!r}")
+    return int(seed)
+
+
+# ---------------------------------------------------------------------------------------------
+# measurements, batched
+
+
+class _Measure:
+    """φ_o(t, q) of every mission of a batch at once (``positions`` (B, N, 2) -> (B, N)).
+
+    The chained-mass ramp and the bilinear field are evaluated with the element-wise arithmetic
+    of :class:`~recorders.scenarios.ChainedMassField` / :class:`~recorders.scenarios.BilinearField`
+    for the whole batch; any other measurement function is called mission by mission.
+    """
+
+    def __init__(self, measures: Sequence[Callable[[int, np.ndarray], np.ndarray]]) -> None:
+        self.measures = list(measures)
+        self.kind = "generic"
+        if all(type(m) is ChainedMassField for m in measures):
+            self.kind = "ramp"
+            m0 = measures[0]
+            self.level = np.array([m.level for m in measures])[:, None]
+            self.shared = all(
+                m.G is m0.G and m.p_bar is m0.p_bar and m.g_n is m0.g_n for m in measures
+            )
+            if self.shared:
+                self.G, self.p_bar, self.g_n = m0.G, m0.p_bar, m0.g_n
+            else:
+                self.G = np.stack([m.G for m in measures], axis=1)
+                self.p_bar = np.stack([m.p_bar for m in measures], axis=1)
+                self.g_n = np.stack([m.g_n for m in measures], axis=1)
+            self.p_tilde = np.stack([m.p_tilde for m in measures], axis=1)  # (T, B, N)
+        elif all(type(m) is BilinearField for m in measures) and all(
+            np.array_equal(m.x, measures[0].x) and np.array_equal(m.y, measures[0].y)
+            for m in measures
+        ):
+            self.kind = "bilinear"
+            self.x, self.y = measures[0].x, measures[0].y
+            self.clamped = np.zeros(len(measures), dtype=np.int64)
+
+    def __call__(self, t: int, pos: np.ndarray) -> np.ndarray:
+        if self.kind == "ramp":
+            if self.shared:
+                pb, gn, g = self.p_bar[t], self.g_n[t], self.G[t]
+            else:
+                pb, gn, g = self.p_bar[t], self.g_n[t], self.G[t]
+            q_tilde = ((pos - pb) * gn).sum(axis=-1)
+            return self.level + g * (q_tilde - self.p_tilde[t])
+        if self.kind == "bilinear":
+            return self._bilinear(t, pos)
+        return np.stack(
+            [np.asarray(m(t, pos[b]), dtype=float) for b, m in enumerate(self.measures)]
+        )
+
+    def _bilinear(self, t: int, pos: np.ndarray) -> np.ndarray:
+        qx = pos[..., 0]
+        qy = pos[..., 1]
+        x, y = self.x, self.y
+        cx = np.clip(qx, x[0], x[-1])
+        cy = np.clip(qy, y[0], y[-1])
+        self.clamped += np.count_nonzero((cx != qx) | (cy != qy), axis=1)
+        i = np.clip(np.searchsorted(x, cx, side="right") - 1, 0, x.size - 2)
+        j = np.clip(np.searchsorted(y, cy, side="right") - 1, 0, y.size - 2)
+        s = (cx - x[i]) / (x[i + 1] - x[i])
+        r = (cy - y[j]) / (y[j + 1] - y[j])
+        f00 = np.empty_like(s)
+        f01 = np.empty_like(s)
+        f10 = np.empty_like(s)
+        f11 = np.empty_like(s)
+        t = int(t)
+        for b, m in enumerate(self.measures):
+            f = m.phi[t]
+            jb, ib = j[b], i[b]
+            f00[b] = f[jb, ib]
+            f01[b] = f[jb, ib + 1]
+            f10[b] = f[jb + 1, ib]
+            f11[b] = f[jb + 1, ib + 1]
+        return (1.0 - r) * ((1.0 - s) * f00 + s * f01) + r * ((1.0 - s) * f10 + s * f11)
+
+    def finish(self) -> None:
+        """Add the clamped-position counts to each mission's measurement function."""
+        if self.kind == "bilinear":
+            for m, c in zip(self.measures, self.clamped.tolist()):
+                m.n_clamped += int(c)
+
+
+# ---------------------------------------------------------------------------------------------
+# the filter and controller, batched
+
+
+def _runtime_gradient(design: ControllerDesign, G: np.ndarray) -> np.ndarray | None:
+    """``G`` as :class:`~recorders.controllers.ControllerRuntime` uses it: (T, N), or None
+    (constant: set once at the start)."""
+    sysm = design.system
+    big_n = sysm.n_sites
+    g = np.asarray(G, dtype=float)
+    if g.ndim == 1:
+        g = g[None, :]
+    if g.ndim != 2 or g.shape[1] != big_n:
+        raise DesignError(f"runtime G must have shape (T, N={big_n}), got {g.shape}")
+    g = np.abs(g)
+    bad = ~(np.isfinite(g) & (g > 0))
+    if bad.any():
+        g = np.where(bad, np.broadcast_to(sysm.G, g.shape), g)
+    return g
+
+
+class _BatchFilter:
+    """:class:`~recorders.estimators.NetworkedKalmanFilter` and the LQG feedback of
+    :class:`~recorders.controllers.ControllerRuntime` for B missions (see the module docstring)."""
+
+    def __init__(
+        self, design: ControllerDesign, G: np.ndarray, n_missions: int, *, share: bool = True
+    ) -> None:
+        sysm = design.system
+        self.design = design
+        big_n = sysm.n_sites
+        n = sysm.n_states
+        m = int(sysm.H.shape[0])
+        p = int(sysm.Cy.shape[0])
+        self.n, self.N, self.m, self.p = n, big_n, m, p
+        self.B = n_missions
+        self.control = design.control
+        if self.control == "all-or-none":
+            self.alpha = float(design.alpha_prior)  # type: ignore[arg-type]
+        elif self.control == "independent":
+            self.alpha = np.array(design.alpha_prior, dtype=float)
+            if self.alpha.ndim == 0:
+                self.alpha = np.full(big_n, float(self.alpha))
+            self.alpha_var = self.alpha * (1.0 - self.alpha)
+        self._A = np.ascontiguousarray(sysm.A)
+        self._B = np.ascontiguousarray(sysm.B)
+        self._BT = self._B.T
+        self._Q = np.ascontiguousarray(sysm.Q)
+        self._AC = np.ascontiguousarray(np.vstack([sysm.A, sysm.Cy]))
+        self._Cy = np.ascontiguousarray(sysm.Cy)
+        self._rv_diag = np.ascontiguousarray(np.diag(sysm.Rv))
+        self._H = np.array(sysm.H)
+        self._R = np.array(sysm.R)
+        self._Sz = np.zeros((n + p, m))
+        self._Sz[:n] = sysm.S
+        self._Sz[n:] = sysm.Sv
+        self._H_phi0 = sysm.H_phi0
+        self._fp_S = sysm.fp.S
+        self._fp_Rv = sysm.fp.Rv
+        self._n_p = sysm.n_p
+        self._r_phi = sysm.r_phi
+        self._Gcur = np.array(sysm.G)
+        self._K = np.ascontiguousarray(design.K_pred)
+        self._umax = sysm.fleet.umax
+        g = _runtime_gradient(design, G)
+        if np.all(g == g[0]):
+            self._set_gradient(g[0])
+            g = None
+        self._Gt = g
+        P0 = sysm.stationary_prior()
+        self.x = np.zeros((n_missions, n))
+        # covariance: shared by the missions in `shared` (lossless so far, applied control)
+        self.can_share = share and self.control == "applied"
+        self.shared = np.full(n_missions, self.can_share)
+        self.P_shared = P0.copy()
+        self.P = np.empty((n_missions, n, n))
+        self.P[:] = P0
+        self._rhs = np.empty((m, 1 + n + p), order="F")
+
+    def _set_gradient(self, g: np.ndarray) -> None:
+        if np.array_equal(g, self._Gcur):
+            return
+        big_n, n_p, n = self.N, self._n_p, self.n
+        self._Gcur = g.copy()
+        np.multiply(g[:, None], self._H_phi0, out=self._H[:big_n])
+        self._R[:big_n, :big_n] = g[:, None] * self._fp_Rv * g[None, :]
+        self._R[:big_n, :big_n] += self._r_phi * np.eye(big_n)
+        np.multiply(-self._fp_S, g[None, :], out=self._Sz[:n_p, :big_n])
+        np.multiply(-self._fp_Rv, g[None, :], out=self._Sz[n:, :big_n])
+
+    def _solve(self, sigma: np.ndarray, innov: np.ndarray, MYT: np.ndarray, step: int) -> np.ndarray:
+        """``Σ⁻¹ [ε, (M; Y)ᵀ]`` as the single filter's ``dposv`` gives it; returns its transpose."""
+        rhs = self._rhs
+        rhs[:, 0] = innov
+        rhs[:, 1:] = MYT
+        _, sol, info = _dposv(sigma, rhs)
+        if info != 0:
+            raise PursuitError(
+                f"estimator step {step}: the innovation covariance Σ is not positive "
+                f"definite (LAPACK dposv info={info}); check R_phi, R_q and the model noise"
+            )
+        return sol.T
+
+    def step(
+        self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One step for every mission: update, command, predict. Returns (u, p̂, std) (B, N)."""
+        big_n, n, m, p = self.N, self.n, self.m, self.p
+        nb = self.B
+        z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
+        rows = np.concatenate([sensor, sensor], axis=1)
+        rows &= np.isfinite(z)
+        full = rows.all(axis=1)
+        if self._Gt is not None:
+            self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
+        H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
+        x = self.x
+        innov = z - np.matmul(H, x[:, :, None])[:, :, 0]
+        x0 = np.empty((nb, n))
+        p_hat = np.empty((nb, p))
+        var = np.empty((nb, p))
+
+        sh = self.shared & full
+        leaving = self.shared & ~full
+        if leaving.any():  # first loss: from now on the mission keeps its own covariance
+            self.P[leaving] = self.P_shared
+            self.shared &= full
+        own = ~sh
+        if sh.any():
+            P = self.P_shared
+            PHt = P @ H.T
+            sigma = H @ PHt
+            sigma += R
+            ACP = AC @ P
+            MY = ACP @ H.T
+            MY += Sz
+            solT = self._solve(sigma, np.zeros(m), MY.T, t)
+            gain = solT[1:]  # (M; Y) Σ⁻¹
+            idx = np.flatnonzero(sh)
+            xs = x[idx]
+            pred = np.matmul(AC, xs[:, :, None])[:, :, 0]
+            pred += np.matmul(gain, innov[idx][:, :, None])[:, :, 0]
+            x0[idx] = pred[:, :n]
+            p_hat[idx] = pred[:, n:]
+            K = solT[1 : 1 + n]
+            F = self._A - K @ H
+            P0 = F @ P @ F.T
+            P0 += self._Q
+            KS = K @ Sz[:n].T
+            P0 -= KS
+            P0 -= KS.T
+            P0 += K @ R @ K.T
+            P0 += P0.T
+            P0 *= 0.5
+            v = (ACP[n:] * self._Cy).sum(axis=1)
+            v += self._rv_diag
+            v -= (MY[n:] * solT[1 + n :]).sum(axis=1)
+            np.maximum(v, 0.0, out=v)
+            var[idx] = v
+            # applied control: x⁻ = x̂⁰ + B u (below); P⁻ = ½ (P⁰ + P⁰ᵀ)
+            self.P_shared = 0.5 * (P0 + P0.T)
+        if own.any():
+            idx = np.flatnonzero(own)
+            a = rows[idx].astype(float)
+            P = self.P[idx]
+            Hm = H[None, :, :] * a[:, :, None]
+            Rm = R[None, :, :] * (a[:, :, None] * a[:, None, :])
+            Rm += _diag_stack(1.0 - a)
+            Szm = Sz[None, :, :] * a[:, None, :]
+            inn = np.where(a > 0, innov[idx], 0.0)
+            HmT = Hm.transpose(0, 2, 1)
+            PHt = np.matmul(P, HmT)
+            sigma = np.matmul(Hm, PHt)
+            sigma += Rm
+            ACP = np.matmul(AC, P)
+            MY = np.matmul(ACP, HmT)
+            MY += Szm
+            MYT = MY.transpose(0, 2, 1)
+            solT = np.empty((idx.size, 1 + n + p, m))
+            for k in range(idx.size):
+                solT[k] = self._solve(sigma[k], inn[k], MYT[k], t)
+            s0 = solT[:, 0, :]
+            pred = np.matmul(AC, x[idx][:, :, None])[:, :, 0]
+            pred += np.matmul(MY, s0[:, :, None])[:, :, 0]
+            x0[idx] = pred[:, :n]
+            p_hat[idx] = pred[:, n:]
+            K = solT[:, 1 : 1 + n, :]
+            KT = K.transpose(0, 2, 1)
+            F = self._A - np.matmul(K, Hm)
+            P0 = np.matmul(np.matmul(F, P), F.transpose(0, 2, 1))
+            P0 += self._Q
+            KS = np.matmul(K, Szm[:, :n].transpose(0, 2, 1))
+            P0 -= KS
+            P0 -= KS.transpose(0, 2, 1)
+            P0 += np.matmul(np.matmul(K, Rm), KT)
+            P0 += P0.transpose(0, 2, 1)
+            P0 *= 0.5
+            v = (ACP[:, n:] * self._Cy).sum(axis=2)
+            v += self._rv_diag
+            v -= (MY[:, n:] * solT[:, 1 + n :]).sum(axis=2)
+            np.maximum(v, 0.0, out=v)
+            var[idx] = v
+            self._P0_own = (idx, P0)
+        # feedback u = −K_pred x̂⁰, saturated
+        u = np.matmul(self._K, x0[:, :, None])[:, :, 0]
+        np.negative(u, out=u)
+        if self._umax is not None:
+            np.clip(u, -self._umax, self._umax, out=u)
+        # time update (prior for the next step)
+        Bm = self._B
+        if self.control == "applied":
+            self.x = x0 + np.matmul(Bm, u[:, :, None])[:, :, 0]
+            if own.any():
+                idx, P0 = self._P0_own
+                self.P[idx] = 0.5 * (P0 + P0.transpose(0, 2, 1))
+        elif self.control == "all-or-none":
+            al = self.alpha
+            bu = np.matmul(Bm, u[:, :, None])[:, :, 0]
+            self.x = x0 + al * bu
+            idx, P0 = self._P0_own
+            Pn = P0 + (al * (1.0 - al)) * (bu[idx][:, :, None] * bu[idx][:, None, :])
+            self.P[idx] = 0.5 * (Pn + Pn.transpose(0, 2, 1))
+        else:
+            au = self.alpha * u
+            self.x = x0 + np.matmul(Bm, au[:, :, None])[:, :, 0]
+            idx, P0 = self._P0_own
+            w = self.alpha_var * u[idx] * u[idx]
+            Pn = P0 + np.matmul(Bm[None, :, :] * w[:, None, :], self._BT)
+            self.P[idx] = 0.5 * (Pn + Pn.transpose(0, 2, 1))
+        return u, p_hat, np.sqrt(np.maximum(var, 0.0))
+
+
+def _diag_stack(d: np.ndarray) -> np.ndarray:
+    """``np.diag`` of each row of ``d`` (B, m) -> (B, m, m)."""
+    b, m = d.shape
+    out = np.zeros((b, m, m))
+    out.reshape(b, m * m)[:, :: m + 1] = d
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the batched mission loop
+
+
+def _prepare(
+    specs: Sequence[MissionSpec],
+    design: ControllerDesign,
+    *,
+    channel: ChannelName,
+    alpha: Any,
+    beta: Any,
+    r_phi: float,
+    r_q: float,
+    q_q: float,
+    burst_length: Any,
+) -> tuple[list[dict[str, Any]], list[Any], list[list[np.random.SeedSequence]]]:
+    """Validate like :func:`~recorders.mission.run_mission`; configs, channels and streams."""
+    if not isinstance(design, ControllerDesign):
+        raise PursuitError(
+            f"design must be a ControllerDesign, got {type(design).__name__}"
+        )
+    for name, v in (("r_phi", r_phi), ("r_q", r_q), ("q_q", q_q)):
+        if not (np.isfinite(v) and v >= 0):
+            raise PursuitError(f"{name}={v!r} must be a finite variance ≥ 0")
+    configs, chans, streams_all = [], [], []
+    for spec in specs:
+        sc = spec.scenario
+        seed = _check_seed(spec.seed)
+        n = sc.n_sites
+        if design.n_sites != n:
+            raise DesignError(
+                f"controller {design.name} was designed for N={design.n_sites} sites, the "
+                f"scenario {sc.dataset}/{sc.instance} has N={n}"
+            )
+        alpha_v = probability_vector("alpha", alpha, n)
+        beta_v = probability_vector("beta", beta, n)
+        cfg = spec.config
+        if cfg is None:
+            cfg = mission_config(
+                sc, design, channel=channel, alpha=alpha_v, beta=beta_v, r_phi=r_phi,
+                r_q=r_q, q_q=q_q, seed=seed,
+            )
+        streams = np.random.SeedSequence(seed).spawn(4)
+        chans.append(make_channel(
+            channel, n_sites=n, seed=streams[3], alpha=alpha_v, beta=beta_v,
+            burst_length=burst_length,
+        ))
+        configs.append(cfg)
+        streams_all.append(streams)
+    return configs, chans, streams_all
+
+
+def _same_reference(scenarios: Sequence[Scenario]) -> bool:
+    s0 = scenarios[0]
+    return all(
+        (s.G is s0.G or np.array_equal(s.G, s0.G)) and s.n_steps == s0.n_steps
+        for s in scenarios
+    )
+
+
+@single_threaded_blas
+def _fly_batch(
+    scenarios: Sequence[Scenario],
+    design: ControllerDesign,
+    chans: Sequence[Any],
+    streams_all: Sequence[list[np.random.SeedSequence]],
+    configs: Sequence[dict[str, Any]],
+    r_phi: float,
+    r_q: float,
+    q_q: float,
+    sink: Any,
+    record_field: bool,
+    share_covariance: bool = True,
+) -> list[MissionResult]:
+    nb = len(scenarios)
+    sc0 = scenarios[0]
+    n, t_steps = sc0.n_sites, sc0.n_steps
+    fleet = design.fleet
+    k = fleet.vehicle.order
+    nu_phi = np.empty((t_steps, nb, n))
+    nu_q = np.empty((t_steps, nb, n))
+    w_q = np.empty((t_steps, nb, n * k))
+    sensor = np.empty((t_steps, nb, n), dtype=bool)
+    command = np.empty((t_steps, nb, n), dtype=bool)
+    for b, (streams, chan) in enumerate(zip(streams_all, chans)):
+        v = np.random.default_rng(streams[0]).standard_normal((t_steps, n))
+        v *= np.sqrt(r_phi)
+        nu_phi[:, b] = v
+        v = np.random.default_rng(streams[1]).standard_normal((t_steps, n))
+        v *= np.sqrt(r_q)
+        nu_q[:, b] = v
+        v = np.random.default_rng(streams[2]).standard_normal((t_steps, n * k))
+        v *= np.sqrt(q_q)
+        w_q[:, b] = v
+        s, c = chan.sample(t_steps)
+        sensor[:, b] = s
+        command[:, b] = c
+
+    shared_ref = all(s.p_bar is sc0.p_bar and s.g_n is sc0.g_n for s in scenarios)
+    if shared_ref:
+        p_bar = sc0.p_bar[:, None]  # (T, 1, N, 2): broadcast over the batch
+        g_n = sc0.g_n[:, None]
+    else:
+        p_bar = np.stack([s.p_bar for s in scenarios], axis=1)
+        g_n = np.stack([s.g_n for s in scenarios], axis=1)
+    truth = np.stack([s.truth_p_tilde for s in scenarios], axis=1)  # (T, B, N)
+    level = np.array([s.level for s in scenarios])[:, None]  # (B, 1)
+    measure = _Measure([s.measure for s in scenarios])
+    filt = _BatchFilter(design, sc0.G, nb, share=share_covariance)
+
+    q_tilde = np.empty((t_steps, nb, n))
+    vehicle_xy = np.empty((t_steps, nb, n, 2))
+    z_phi = np.empty((t_steps, nb, n))
+    z_q = np.empty((t_steps, nb, n))
+    p_hat = np.empty((t_steps, nb, n))
+    p_std = np.empty((t_steps, nb, n))
+    u_cmd = np.empty((t_steps, nb, n))
+    u_app = np.empty((t_steps, nb, n))
+
+    integrator = fleet.is_integrator
+    umax = fleet.umax
+    A_q, B_q, C_q = fleet.A, fleet.B, fleet.C
+    xq = np.zeros((nb, n * k))
+    if sink is not None:
+        sink.begin(
+            truth=truth,
+            truth_xy=p_bar + g_n * truth[:, :, :, None],
+            p_bar=p_bar, g_n=g_n, G=sc0.G, level=level,
+            field=[s.field_snapshot for s in scenarios]
+            if record_field and all(s.field_snapshot is not None for s in scenarios) else None,
+        )
+    for t in range(t_steps):
+        q = xq if integrator else np.matmul(C_q, xq[:, :, None])[:, :, 0]
+        q_tilde[t] = q
+        pos = vehicle_xy[t]
+        np.multiply(g_n[t], q[:, :, None], out=pos)
+        pos += p_bar[t]
+        phi = measure(t, pos)
+        zp = z_phi[t]
+        np.add(phi, nu_phi[t], out=zp)
+        zp -= level
+        zq = z_q[t]
+        np.add(q, nu_q[t], out=zq)
+        u, ph, ps = filt.step(t, zp, zq, sensor[t])
+        u_cmd[t] = u
+        p_hat[t] = ph
+        p_std[t] = ps
+        ua = u_app[t]
+        np.multiply(u, command[t], out=ua)
+        if umax is not None:
+            np.clip(ua, -umax, umax, out=ua)
+        if sink is not None:
+            sink.step(t, pos=pos, q_tilde=q, p_hat=ph, p_std=ps, z_phi=zp, z_q=zq,
+                      sensor=sensor[t], command=command[t], u_cmd=u, u_app=ua)
+        if integrator:
+            xq = xq + ua
+            xq += w_q[t]
+        else:
+            xq = (np.matmul(A_q, xq[:, :, None])[:, :, 0]
+                  + np.matmul(B_q, ua[:, :, None])[:, :, 0] + w_q[t])
+    measure.finish()
+
+    results = []
+    for b, sc in enumerate(scenarios):
+        truth_b = sc.truth_p_tilde
+        out = dict(
+            p_tilde=truth_b, p_tilde_hat=p_hat[:, b].copy(), p_tilde_std=p_std[:, b].copy(),
+            q_tilde=q_tilde[:, b].copy(), vehicle_xy=vehicle_xy[:, b].copy(),
+            truth_xy=sc.p_bar + sc.g_n * truth_b[:, :, None], z_phi=z_phi[:, b].copy(),
+            z_q=z_q[:, b].copy(), sensor_delivered=sensor[:, b].copy(),
+            command_delivered=command[:, b].copy(), u_commanded=u_cmd[:, b].copy(),
+            u_applied=u_app[:, b].copy(),
+        )
+        for v in out.values():
+            if v.flags.writeable:
+                v.setflags(write=False)
+        results.append(MissionResult(config=configs[b], dt_s=sc.dt_s, **out))
+    return results
+
+
+def _groups(specs: Sequence[MissionSpec], size: int) -> list[list[int]]:
+    """Indices of the batches: missions sharing the reference gradient G and T, in order,
+    cut into pieces of ``size``."""
+    by_ref: list[tuple[Scenario, list[int]]] = []
+    for i, sp in enumerate(specs):
+        for sc, members in by_ref:
+            if _same_reference([sc, sp.scenario]):
+                members.append(i)
+                break
+        else:
+            by_ref.append((sp.scenario, [i]))
+    out = []
+    for _, members in by_ref:
+        for j in range(0, len(members), size):
+            out.append(members[j : j + size])
+    return out
+
+
+def _as_specs(
+    scenarios: Sequence[Scenario] | None, seeds: Sequence[int] | None,
+    specs: Sequence[MissionSpec] | None,
+) -> list[MissionSpec]:
+    if specs is not None:
+        if scenarios is not None or seeds is not None:
+            raise PursuitError("give either specs or scenarios and seeds, not both")
+        return list(specs)
+    if scenarios is None or seeds is None:
+        raise PursuitError("give the missions as specs, or as scenarios and seeds")
+    scenarios, seeds = list(scenarios), list(seeds)
+    if len(scenarios) != len(seeds):
+        raise PursuitError(f"{len(scenarios)} scenarios but {len(seeds)} seeds")
+    return [MissionSpec(sc, s) for sc, s in zip(scenarios, seeds)]
+
+
+def run_batch(
+    scenarios: Sequence[Scenario] | None = None,
+    design: ControllerDesign | None = None,
+    *,
+    channel: ChannelName,
+    alpha: Any,
+    beta: Any,
+    r_phi: float,
+    r_q: float = 0.01,
+    q_q: float = 0.01,
+    seeds: Sequence[int] | None = None,
+    specs: Sequence[MissionSpec] | None = None,
+    burst_length: float | Sequence[float] | None = None,
+    batch_size: int | None = None,
+    share_covariance: bool = True,
+) -> list[MissionResult]:
+    """Fly missions of one design, batched; the same results as one
+    :func:`~recorders.mission.run_mission` per mission (see the module docstring).
+
+    Parameters
+    ----------
+    scenarios, seeds : sequence
+        The held-out scenarios and each mission's seed (or ``specs``).
+    design : ControllerDesign
+        One design for every mission (a sweep chunk's).
+    channel, alpha, beta, r_phi, r_q, q_q, burst_length
+        As :func:`~recorders.mission.run_mission`.
+    specs : sequence of MissionSpec, optional
+        Instead of ``scenarios`` and ``seeds``.
+    batch_size : int, optional
+        Missions advanced together (default: :func:`batch_size_for`). The results do not
+        depend on it.
+    share_covariance : bool
+        Let lossless missions share one covariance recursion (see the module docstring);
+        ``False`` runs every mission on its own, bit for bit as ``run_mission``.
+
+    Returns
+    -------
+    list of MissionResult
+        In the missions' order.
+    """
+    mspecs = _as_specs(scenarios, seeds, specs)
+    if design is None:
+        raise PursuitError("run_batch needs a design (recorders.controllers.design_controller)")
+    if not mspecs:
+        return []
+    configs, chans, streams = _prepare(
+        mspecs, design, channel=channel, alpha=alpha, beta=beta, r_phi=r_phi, r_q=r_q,
+        q_q=q_q, burst_length=burst_length,
+    )
+    sc0 = mspecs[0].scenario
+    size = batch_size_for(len(mspecs), n_steps=sc0.n_steps, n_sites=sc0.n_sites,
+                          n_states=design.system.n_states, batch_size=batch_size)
+    results: list[MissionResult | None] = [None] * len(mspecs)
+    for group in _groups(mspecs, size):
+        res = _fly_batch(
+            [mspecs[i].scenario for i in group], design, [chans[i] for i in group],
+            [streams[i] for i in group], [configs[i] for i in group], r_phi, r_q, q_q,
+            None, False, share_covariance,
+        )
+        for i, r in zip(group, res):
+            results[i] = r
+    return results  # type: ignore[return-value]
+
+
+def record_batch(
+    specs: Sequence[MissionSpec],
+    design: ControllerDesign,
+    *,
+    channel: ChannelName,
+    alpha: Any,
+    beta: Any,
+    r_phi: float,
+    r_q: float = 0.01,
+    q_q: float = 0.01,
+    burst_length: float | Sequence[float] | None = None,
+    attachments: Any = None,
+    record_field: bool = False,
+    batch_size: int | None = None,
+    compression: str = "zstd",
+    flush_every: int = 1,
+    share_covariance: bool = True,
+    keep_results: bool = False,
+) -> list[BatchOutcome]:
+    """Fly and record missions of one design, batched: one MCAP log per mission.
+
+    Each ``spec.path`` receives the log :class:`recorders.recorder.MissionRecorder` would write
+    for that mission (``spec.config``, or :func:`~recorders.mission.mission_config` of it, and
+    ``attachments``). A batch that raises is flown again mission by mission, so a failing
+    mission leaves its own log with status ``failed`` and the error text, and the others are
+    recorded as if alone (their results do not depend on the batch).
+
+    Parameters
+    ----------
+    specs : sequence of MissionSpec
+        The missions, each with its ``path``.
+    design : ControllerDesign
+    channel, alpha, beta, r_phi, r_q, q_q, burst_length
+        As :func:`~recorders.mission.run_mission`.
+    attachments : mapping or sequence of mappings, optional
+        ``{"model.npz": arrays or bytes}`` shared by every mission, or one per mission.
+    record_field : bool
+        Also write ``/field`` (when every scenario has a snapshot).
+    batch_size : int, optional
+        Missions per batch (default :func:`batch_size_for`); the logs do not depend on it.
+    compression, flush_every
+        See :class:`recorders.batch_recorder.BatchRecorder`.
+    share_covariance : bool
+        Let lossless missions share one covariance recursion (see the module docstring);
+        ``False`` runs every mission on its own, bit for bit as ``run_mission``.
+    keep_results : bool
+        Return each mission's :class:`~recorders.mission.MissionResult` in its outcome.
+
+    Returns
+    -------
+    list of BatchOutcome
+        In the missions' order.
+    """
+    from .batch_recorder import BatchRecorder
+
+    mspecs = list(specs)
+    if not mspecs:
+        return []
+    for sp in mspecs:
+        if sp.path is None:
+            raise PursuitError(f"record_batch: mission seed {sp.seed} has no log path")
+    configs, _, _ = _prepare(
+        mspecs, design, channel=channel, alpha=alpha, beta=beta, r_phi=r_phi, r_q=r_q,
+        q_q=q_q, burst_length=burst_length,
+    )
+    if attachments is None or isinstance(attachments, dict):
+        atts = [attachments] * len(mspecs)
+    else:
+        atts = list(attachments)
+    sc0 = mspecs[0].scenario
+    size = batch_size_for(len(mspecs), n_steps=sc0.n_steps, n_sites=sc0.n_sites,
+                          n_states=design.system.n_states, batch_size=batch_size)
+    outcomes: list[BatchOutcome | None] = [None] * len(mspecs)
+
+    def fly(group: list[int]) -> None:
+        scs = [mspecs[i].scenario for i in group]
+        field = bool(record_field and all(s.field_snapshot is not None for s in scs))
+        rec = BatchRecorder(
+            [mspecs[i].path for i in group], [configs[i] for i in group],  # type: ignore[misc]
+            attachments=[atts[i] for i in group], field_topic=field,
+            compression=compression, flush_every=flush_every,
+        )
+        # fresh streams and channels (spawning advances a SeedSequence): a failed batch is
+        # flown again from exactly the streams run_mission would use
+        st = [np.random.SeedSequence(int(mspecs[i].seed)).spawn(4) for i in group]
+        ch = [make_channel(channel, n_sites=s.n_sites, seed=ss[3],
+                           alpha=probability_vector("alpha", alpha, s.n_sites),
+                           beta=probability_vector("beta", beta, s.n_sites),
+                           burst_length=burst_length) for ss, s in zip(st, scs)]
+        rec.open()
+        try:
+            res = _fly_batch(scs, design, ch, st,
+                             [configs[i] for i in group], r_phi, r_q, q_q, rec, field,
+                             share_covariance)
+        except Exception as exc:
+            rec.close(error=f"{type(exc).__name__}: {exc}")
+            raise
+        rec.close()
+        for i, r in zip(group, res):
+            outcomes[i] = BatchOutcome(Path(mspecs[i].path), "complete", None,  # type: ignore[arg-type]
+                                       r if keep_results else None)
+
+    for group in _groups(mspecs, size):
+        try:
+            fly(group)
+        except Exception as exc:  # noqa: BLE001 - isolate the failing mission(s)
+            if len(group) == 1:
+                i = group[0]
+                outcomes[i] = BatchOutcome(Path(mspecs[i].path), "failed",  # type: ignore[arg-type]
+                                           f"{type(exc).__name__}: {exc}")
+                continue
+            for i in group:
+                try:
+                    fly([i])
+                except Exception as exc1:  # noqa: BLE001
+                    outcomes[i] = BatchOutcome(Path(mspecs[i].path), "failed",  # type: ignore[arg-type]
+                                               f"{type(exc1).__name__}: {exc1}")
+    return outcomes  # type: ignore[return-value]
