@@ -28,13 +28,20 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import struct
+import zlib
+
 import numpy as np
 import orjson
+from mcap.opcode import Opcode
 
 from pursuit_replay import schema
 from pursuit_replay.errors import LogError
 
-from .mcap_writer import CompressionType, Writer
+from .mcap_writer import CompressionType, Writer, _message_indexes_struct
+
+_crc32 = zlib.crc32
+_OP_CHUNK = int(Opcode.CHUNK)
 from .recorder import DEFAULT_CHUNK_SIZE, MissionRecorder
 
 __all__ = ["BatchRecorder", "COMPRESSIONS", "encode_rows"]
@@ -51,12 +58,85 @@ def encode_rows(values: np.ndarray) -> list[bytes]:
     return text[2:-2].split(b"],[")
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ").pack
+_OP_MESSAGE = int(Opcode.MESSAGE)
+_OP_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
+_OP_CHUNK_INDEX = int(Opcode.CHUNK_INDEX)
+
+
+class _StepWriter(Writer):
+    """:class:`recorders.mcap_writer.Writer` with a fast path for the recorder's pattern: one
+    step's messages, one per channel, forming one chunk of their own (the bytes of
+    ``add_messages`` then ``flush`` on an empty chunk; tests/test_batch.py checks them)."""
+
+    def write_step(self, log_time: int, sequence: int, messages: list[tuple[int, bytes]]) -> None:
+        """``add_messages(log_time, log_time, sequence, messages)`` then ``flush()``."""
+        total = 0
+        for _, data in messages:
+            total += 31 + len(data)
+        if (self._chunk_parts or not self._use_chunking or not self._message_indexes
+                or not self._chunk_indexes or total > self._chunk_size
+                or len({c for c, _ in messages}) != len(messages)):
+            self.add_messages(log_time, log_time, sequence, messages)
+            self.flush()
+            return
+        parts = []
+        offsets = []
+        off = 0
+        for channel_id, data in messages:
+            parts.append(_MESSAGE_HEAD(_OP_MESSAGE, 22 + len(data), channel_id, sequence,
+                                       log_time, log_time))
+            parts.append(data)
+            offsets.append(off)
+            off += 31 + len(data)
+        chunk_data = b"".join(parts)
+        if self._message_count == 0 or log_time < self._message_start_time:
+            self._message_start_time = log_time
+        if log_time > self._message_end_time:
+            self._message_end_time = log_time
+        self._chunk_count += 1
+        compressed = self._compress(chunk_data) if self._compress is not None else chunk_data
+        crc = _crc32(chunk_data) if self._enable_crcs else 0
+        compression_str = self._compression_str
+        body_len = 36 + len(compression_str) + len(compressed)
+        chunk_start = self._pos
+        chunk_length = 9 + body_len
+        head = self._chunk_head(_OP_CHUNK, body_len, log_time, log_time, off, crc,
+                                compression_str, len(compressed))
+        k = len(messages)
+        counts = self._channel_message_counts
+        values: list[int] = []
+        index_offsets: list[int] = []
+        at = chunk_start + chunk_length
+        for (channel_id, _), o in zip(messages, offsets):
+            counts[channel_id] = counts.get(channel_id, 0) + 1
+            values += (_OP_MESSAGE_INDEX, 22, channel_id, 16, log_time, o)
+            index_offsets += (channel_id, at)
+            at += 31
+        self._message_count += k
+        indexes = _message_indexes_struct((2,) * k).pack(*values)
+        packer = self._chunk_index_structs.get(k)
+        if packer is None:
+            packer = self._chunk_index_structs[k] = struct.Struct(
+                f"<BQQQQQI{'HQ' * k}Q{len(compression_str)}sQQ"
+            )
+        self._chunk_index_records.append(
+            packer.pack(
+                _OP_CHUNK_INDEX, 60 + 10 * k + len(compression_str), log_time, log_time,
+                chunk_start, chunk_length, 10 * k, *index_offsets, 31 * k,
+                compression_str, len(compressed), off,
+            )
+        )
+        self._emit(b"".join((head, compressed, indexes)))
+        self._stream.flush()
+
+
 def _writer_for(compression: str) -> type[Writer]:
     if compression == "zstd":
-        return Writer
+        return _StepWriter
     kind = CompressionType.LZ4 if compression == "lz4" else CompressionType.NONE
 
-    class _Writer(Writer):
+    class _Writer(_StepWriter):
         def __init__(self, *args: Any, compression: Any = None, **kwargs: Any) -> None:
             super().__init__(*args, compression=kind, **kwargs)
 
@@ -73,23 +153,58 @@ class _Log(MissionRecorder):
             raise LogError(f"{self.path}: write_encoded({step}) on a recorder that is not open")
         if self._last_step is not None and step <= self._last_step:
             raise LogError(f"{self.path}: step {step} does not follow step {self._last_step}")
-        writer.add_messages(t_ns, t_ns, step, messages)
         self._last_step = step
         self.steps_recorded += 1
         self._since_flush += 1
         if self._since_flush >= self._flush_every:
-            writer.flush()
+            writer.write_step(t_ns, step, messages)  # add_messages + flush, fast
             self._since_flush = 0
+        else:
+            writer.add_messages(t_ns, t_ns, step, messages)
 
     def channel_ids(self) -> dict[str, int]:
         return {topic: layout[0] for topic, layout in self._layouts.items()}
 
 
-def _template(topic: str) -> tuple[bytes, tuple[bytes, ...]]:
-    """``'{"step":'`` and the separators before each field's row of a topic's message."""
+def _separators(topic: str) -> tuple[bytes, ...]:
+    """The constant text around a topic's rows: before the first, between, after the last."""
     names = schema.TOPICS[topic].field_names
-    seps = tuple(b',"' + name.encode() + b'":[' for name in names)
-    return b'{"step":', seps
+    return (b',"' + names[0].encode() + b'":[',
+            *(b'],"' + name.encode() + b'":[' for name in names[1:]), b"]}")
+
+
+_SEPARATORS = {topic: _separators(topic) for topic in schema.TOPICS}
+
+
+def _join_one(prefix: bytes, seps: tuple[bytes, ...], rows: Sequence[bytes]) -> bytes:
+    parts = [prefix, rows[0]]
+    for sep, row in zip(seps[1:], rows[1:]):
+        parts += (sep, row)
+    parts.append(seps[-1])
+    return b"".join(parts)
+
+
+def _assemble1(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
+    e = s[1]
+    return [b"".join((p, a, e)) for a in c[0]]
+
+
+def _assemble2(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
+    s1, e = s[1], s[2]
+    return [b"".join((p, a, s1, b, e)) for a, b in zip(c[0], c[1])]
+
+
+def _assemble3(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
+    s1, s2, e = s[1], s[2], s[3]
+    return [b"".join((p, a, s1, b, s2, d, e)) for a, b, d in zip(c[0], c[1], c[2])]
+
+
+def _assemble_n(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
+    return [_join_one(p, s, rows) for rows in zip(*c)]
+
+
+_ASSEMBLE = {1: _assemble1, 2: _assemble2, 3: _assemble3, 4: _assemble_n, 5: _assemble_n,
+             6: _assemble_n}
 
 
 class BatchRecorder:
@@ -153,6 +268,7 @@ class BatchRecorder:
             log.path.parent.mkdir(parents=True, exist_ok=True)
             log.open()
         self._ids = self.logs[0].channel_ids() if self.logs else {}
+        self._cids = [self._ids[topic] for topic in schema.REQUIRED_TOPICS]
 
     def close(self, error: str | None = None) -> None:
         """Finish every open log: ``complete``, or ``failed`` with ``error``."""
@@ -235,29 +351,18 @@ class BatchRecorder:
             ("/controller/command", [encode_rows(u_cmd), encode_rows(u_app)]),
         ]
         nb = len(self.logs)
-        per_mission: list[list[tuple[int, bytes]]] = [[] for _ in range(nb)]
-        ids = self._ids
+        per_topic: list[list[bytes]] = []
         for topic, cols in topics:
-            head, seps = _template(topic)
-            cid = ids[topic]
-            prefix = head + step_text
+            seps = _SEPARATORS[topic]
+            prefix = b'{"step":' + step_text + seps[0]
             if len(cols[0]) == 1 and nb > 1:  # one shared message for the batch
-                parts = [prefix]
-                for sep, col in zip(seps, cols):
-                    parts += (sep, col[0], b"]")
-                parts.append(b"}")
-                msg = b"".join(parts)
-                for lst in per_mission:
-                    lst.append((cid, msg))
-                continue
-            for b in range(nb):
-                parts = [prefix]
-                for sep, col in zip(seps, cols):
-                    parts += (sep, col[b], b"]")
-                parts.append(b"}")
-                per_mission[b].append((cid, b"".join(parts)))
+                per_topic.append([_join_one(prefix, seps, [c[0] for c in cols])] * nb)
+            else:
+                per_topic.append(_ASSEMBLE[len(cols)](prefix, seps, cols))
+        ids = self._cids
+        per_mission = [list(zip(ids, msgs)) for msgs in zip(*per_topic)]
         if self._field is not None:
-            cid = ids["/field"]
+            cid = self._ids["/field"]
             specs = schema.TOPICS["/field"].fields
             for b, snap in enumerate(self._field):
                 log = self.logs[b]
