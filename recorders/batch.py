@@ -70,6 +70,8 @@ __all__ = [
     "mission_bytes",
     "run_batch",
     "record_batch",
+    "record_chunk",
+    "sweep_chunk",
 ]
 
 #: Missions per batch when neither ``batch_size`` nor a memory budget says otherwise: beyond
@@ -858,3 +860,79 @@ def record_batch(
                     outcomes[i] = BatchOutcome(Path(mspecs[i].path), "failed",  # type: ignore[arg-type]
                                                f"{type(exc1).__name__}: {exc1}")
     return outcomes  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------------------------------------
+# adapters to today's recipe tasks and sweep chunks
+
+
+def record_chunk(
+    tasks: Sequence[Any],
+    scenario_set: Any,
+    out_dir: str | os.PathLike[str],
+    *,
+    batch_size: int | None = None,
+    compression: str = "zstd",
+    flush_every: int = 1,
+) -> list[BatchOutcome]:
+    """Record recipe tasks (:class:`recorders.recipes.MissionTask`) of a scenario set, batched.
+
+    The batched counterpart of :func:`recorders.commands.record.record_task` for many tasks:
+    the same design (made once per set and key), configuration (``r_phi_scaled`` exactly the
+    task's), attachment bytes, ``/field`` rule and file names (``out_dir / task.filename``).
+    Tasks are grouped by design key ``(controller, channel, r_phi_scaled)``, each group flown by
+    :func:`record_batch`.
+    """
+    from .commands.record import _attachments, _design, _scenario
+
+    sset = scenario_set
+    r = sset.recipe
+    out = Path(out_dir)
+    groups: dict[tuple[Any, ...], list[int]] = {}
+    for i, task in enumerate(tasks):
+        groups.setdefault((task.controller, task.channel, float(task.r_phi_scaled)), []).append(i)
+    outcomes: list[BatchOutcome | None] = [None] * len(tasks)
+    for (controller, channel, r_phi_scaled), members in groups.items():
+        design = _design(sset, controller, r_phi_scaled)
+        r_phi = sset.r_phi(r_phi_scaled)
+        specs = []
+        for i in members:
+            task = tasks[i]
+            scenario = _scenario(sset, task.instance)
+            config = mission_config(
+                scenario, design, channel=channel, alpha=list(r.channel.alpha),
+                beta=list(r.channel.beta), r_phi=r_phi, r_q=r.noise.r_q, q_q=r.noise.q_q,
+                seed=task.seed,
+            )
+            config["r_phi_scaled"] = float(task.r_phi_scaled)
+            specs.append(MissionSpec(scenario, task.seed, out / task.filename, config))
+        attachments = _attachments(specs[0].scenario, design, sset)
+        res = record_batch(
+            specs, design, channel=channel, alpha=list(r.channel.alpha),
+            beta=list(r.channel.beta), r_phi=r_phi, r_q=r.noise.r_q, q_q=r.noise.q_q,
+            burst_length=r.channel.burst_length if channel == "GE" else None,
+            attachments=attachments, record_field=bool(r.record_field),
+            batch_size=batch_size, compression=compression, flush_every=flush_every,
+        )
+        for i, o in zip(members, res):
+            outcomes[i] = o
+    return outcomes  # type: ignore[return-value]
+
+
+def sweep_chunk(state: Any, tasks: Sequence[Any], out_dir: Path) -> list[Any]:
+    """A chunk function for :func:`recorders.sweep.run_chunks` (the batched ``_sweep_chunk``):
+    records a chunk's tasks with :func:`record_chunk` and reports one ``TaskOutcome`` each.
+
+    The chunk's CPU and wall time are shared evenly by its missions (they are flown together).
+    """
+    import time
+
+    from .sweep import TaskOutcome
+
+    who = f"pid:{os.getpid()}"
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = record_chunk(list(tasks), state.scenarios, out_dir)
+    n = max(1, len(res))
+    wall, cpu = (time.perf_counter() - t0) / n, (time.process_time() - c0) / n
+    return [TaskOutcome(t.filename, o.status, o.error, wall, who, cpu)  # type: ignore[arg-type]
+            for t, o in zip(tasks, res)]

@@ -1,0 +1,318 @@
+"""The batched mission engine and recorder (recorders.batch, recorders.batch_recorder).
+
+The reference is today's one-at-a-time engine, :func:`recorders.mission.run_mission`, and its
+:class:`~recorders.recorder.MissionRecorder` logs: a batched mission must give the same numbers
+(bit for bit when it keeps its own covariance, to round-off when lossless missions share one)
+and the same log bytes, whatever the batch size. Closed forms: the shared covariance of a
+lossless batch converges to the filter DARE solution (scipy, on the design's matrices), and the
+delivered fractions of a batch's channels match β_j, α_j within binomial bounds.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from pursuit_replay import schema
+from pursuit_replay.errors import PursuitError
+from pursuit_replay.replay import open_log
+from recorders.batch import (
+    MissionSpec,
+    batch_size_for,
+    record_batch,
+    run_batch,
+)
+from recorders.batch import _Measure
+from recorders.controllers import design_controller
+from recorders.mission import Scenario, mission_attachments, mission_config, run_mission
+from recorders.recorder import MissionRecorder, npz_bytes
+from recorders.scenarios import BilinearField
+from recorders.threads import single_threaded_blas
+
+from test_mission import ALPHA, BETA, N, R_PHI, T, _models, _scenario
+
+PAIRS = [
+    ("non-reacting", "NC"), ("loners", "NC"), ("naive", "IL"), ("all-or-none", "IL"),
+    ("mixed-loss", "IL"), ("lower-bound", "PC"), ("exact", "PC"),
+    ("naive", "GE"), ("naive", "TL"), ("lower-bound", "IL"), ("all-or-none", "GE"),
+]
+#: controllers whose filter never shares a covariance (Garone prior: P depends on u)
+OWN = {"all-or-none", "mixed-loss"}
+SEEDS = [3, 17, 5, 99, 41]
+FIELDS = ("p_tilde_hat", "p_tilde_std", "q_tilde", "vehicle_xy", "z_phi", "z_q",
+          "u_commanded", "u_applied")
+#: round-off bound for missions sharing a covariance: one product is regrouped per step
+#: (M (Σ⁻¹ ε) vs (M Σ⁻¹) ε), a few ulp, carried by a stable closed loop over T = 60 steps;
+#: 1e-10 is 10⁵ ulp of these O(1) values and far below any modelling difference.
+RTOL = ATOL = 1e-10
+
+
+@pytest.fixture(scope="module")
+def sc():
+    coupled, _, _ = _models()
+    base = _scenario()
+    qw = coupled.K @ coupled.Re @ coupled.K.T
+    return Scenario(**{**base.__dict__, "exact": (coupled.A, coupled.C, 0.5 * (qw + qw.T))})
+
+
+def _design(sc, name):
+    return design_controller(name, model=sc.model, local_model=sc.local_model, exact=sc.exact,
+                             G=sc.G, r_phi=R_PHI, alpha=ALPHA, beta=BETA)
+
+
+def _kw(channel):
+    return dict(channel=channel, alpha=ALPHA, beta=BETA, r_phi=R_PHI)
+
+
+_single = single_threaded_blas(run_mission)  # as sweep workers run it (one BLAS thread)
+
+
+@pytest.mark.parametrize("name, channel", PAIRS)
+def test_batch_equals_run_mission_for_every_controller_and_channel(sc, name, channel):
+    d = _design(sc, name)
+    single = [_single(sc, d, seed=s, **_kw(channel)) for s in SEEDS]
+    own = run_batch([sc] * 5, d, seeds=SEEDS, batch_size=3, share_covariance=False,
+                    **_kw(channel))
+    shared = run_batch([sc] * 5, d, seeds=SEEDS, batch_size=3, **_kw(channel))
+    for a, b, c in zip(single, own, shared):
+        assert b.config == a.config
+        for f in ("p_tilde", "sensor_delivered", "command_delivered"):
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f))
+            np.testing.assert_array_equal(getattr(c, f), getattr(a, f))
+        for f in FIELDS:  # own covariance: the single mission's numbers, bit for bit
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+            if name in OWN or (channel == "IL" and not a.sensor_delivered[0].all()):
+                np.testing.assert_array_equal(getattr(c, f), getattr(a, f), err_msg=f)
+            else:
+                np.testing.assert_allclose(getattr(c, f), getattr(a, f), rtol=RTOL, atol=ATOL,
+                                           err_msg=f)
+        assert c.estimation_rms == pytest.approx(a.estimation_rms, rel=RTOL)
+
+
+@pytest.mark.parametrize("name, channel", [("lower-bound", "PC"), ("naive", "GE"),
+                                           ("mixed-loss", "IL")])
+def test_results_do_not_depend_on_batch_size(sc, name, channel):
+    d = _design(sc, name)
+    seeds = list(range(8))
+    runs = [run_batch([sc] * 8, d, seeds=seeds, batch_size=bs, **_kw(channel))
+            for bs in (1, 3, 8)]
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            for f in FIELDS:
+                np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+
+
+def _single_log(path, sc, d, seed, channel, att):
+    cfg = mission_config(sc, d, seed=seed, **_kw(channel))
+    with MissionRecorder(path, cfg, attachments=att, field_topic=True) as rec:
+        _single(sc, d, seed=seed, recorder=rec, record_field=True, **_kw(channel))
+
+
+@pytest.mark.parametrize("name, channel", [("naive", "IL"), ("mixed-loss", "IL"),
+                                           ("lower-bound", "PC"), ("loners", "NC")])
+def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
+    sc, tmp_path, name, channel
+):
+    d = _design(sc, name)
+    att = {schema.MODEL_ATTACHMENT: npz_bytes(schema.MODEL_ATTACHMENT,
+                                              mission_attachments(sc, d)[schema.MODEL_ATTACHMENT])}
+    seeds = [3, 17, 5]
+    for s in seeds:
+        _single_log(tmp_path / f"single-{s}.mcap", sc, d, s, channel, att)
+    for bs in (1, 3, 8):
+        for share in (True, False):
+            specs = [MissionSpec(sc, s, tmp_path / f"b{bs}-{share}-{s}.mcap") for s in seeds]
+            out = record_batch(specs, d, attachments=att, batch_size=bs, record_field=True,
+                               share_covariance=share, **_kw(channel))
+            assert [o.status for o in out] == ["complete"] * 3
+    for s in seeds:
+        single = (tmp_path / f"single-{s}.mcap").read_bytes()
+        shared = (tmp_path / f"b1-True-{s}.mcap").read_bytes()
+        for bs in (3, 8):  # byte-identical whatever the batch size
+            assert (tmp_path / f"b{bs}-True-{s}.mcap").read_bytes() == shared
+            assert (tmp_path / f"b{bs}-False-{s}.mcap").read_bytes() == single
+        assert (tmp_path / f"b1-False-{s}.mcap").read_bytes() == single
+        if name in ("naive", "mixed-loss"):  # lossy from step 0: never shared
+            assert shared == single
+        # content: configuration, attachment, status equal; messages equal to round-off
+        a, b = open_log(tmp_path / f"single-{s}.mcap"), open_log(tmp_path / f"b3-True-{s}.mcap")
+        assert b.config == a.config and b.status == a.status == "complete"
+        assert b.steps_recorded == a.steps_recorded == T
+        assert sorted(b.model) == sorted(a.model)
+        for k in a.model:
+            np.testing.assert_array_equal(b.model[k], a.model[k])
+        for topic in schema.REQUIRED_TOPICS + schema.OPTIONAL_TOPICS:
+            for f in schema.TOPICS[topic].field_names:
+                x, y = a[topic][f].values, b[topic][f].values
+                if x.dtype == bool:
+                    np.testing.assert_array_equal(y, x)
+                else:
+                    np.testing.assert_allclose(y, x, rtol=RTOL, atol=ATOL)
+
+
+def test_shared_covariance_converges_to_the_filter_dare(sc):
+    """Lossless missions share P(t); its p̃ variance tends to the DARE's (scipy, independent)."""
+    d = _design(sc, "lower-bound")
+    res = run_batch([sc] * 3, d, seeds=[1, 2, 3], **_kw("PC"))
+    sysm = d.system
+    # the runtime uses G[t]; this scenario's G is constant, so the DARE at that G is the limit
+    s2 = sysm.with_gradient(sc.G[0])
+    P = solve_discrete_are(s2.A.T, s2.H.T, s2.Q, s2.R, s=s2.S)
+    Sig = s2.H @ P @ s2.H.T + s2.R
+    Y = s2.Cy @ P @ s2.H.T + s2.Sv
+    var = np.diag(s2.Cy @ P @ s2.Cy.T + s2.Rv - Y @ np.linalg.solve(Sig, Y.T))
+    for r in res:  # the filter starts at the stationary prior; after T = 60 steps, converged
+        np.testing.assert_allclose(r.p_tilde_std[-1], np.sqrt(var), rtol=1e-8)
+        np.testing.assert_array_equal(r.p_tilde_std, res[0].p_tilde_std)  # one shared P(t)
+
+
+def test_delivered_fractions_match_alpha_and_beta(sc):
+    d = _design(sc, "naive")
+    n_miss = 40
+    res = run_batch([sc] * n_miss, d, seeds=list(range(n_miss)), **_kw("IL"))
+    trials = n_miss * T
+    for key, p in (("sensor_delivered", BETA), ("command_delivered", ALPHA)):
+        rate = np.mean([getattr(r, key) for r in res], axis=(0, 1))
+        sd = np.sqrt(np.asarray(p) * (1 - np.asarray(p)) / trials)
+        assert np.all(np.abs(rate - p) < 4.5 * sd), (key, rate, p)
+
+
+def test_bilinear_measurement_batched_equals_the_field(sc):
+    rng = np.random.default_rng(5)
+    x, y = np.linspace(-1, 4, 9), np.linspace(-3, 3, 7)
+    fields = [BilinearField(x, y, rng.normal(size=(T, 7, 9))) for _ in range(4)]
+    singles = [BilinearField(f.x, f.y, f.phi) for f in fields]
+    m = _Measure(fields)
+    assert m.kind == "bilinear"
+    for t in (0, 7, T - 1):
+        pos = rng.uniform(-2, 5, size=(4, N, 2))  # some off the grid: clamped
+        got = m(t, pos)
+        for b in range(4):
+            np.testing.assert_array_equal(got[b], singles[b](t, pos[b]))
+    m.finish()
+    assert [f.n_clamped for f in fields] == [f.n_clamped for f in singles]
+    assert sum(f.n_clamped for f in fields) > 0
+
+
+def test_a_failing_mission_fails_alone(sc, tmp_path):
+    d = _design(sc, "naive")
+
+    def broken(t, pos):
+        if t == 10:
+            raise ValueError("sensor fault at step 10")
+        return sc.measure(t, pos)
+
+    bad = Scenario(**{**sc.__dict__, "measure": broken, "instance": 8})
+    specs = [MissionSpec(s, seed, tmp_path / f"m{i}.mcap")
+             for i, (s, seed) in enumerate([(sc, 1), (bad, 2), (sc, 3)])]
+    out = record_batch(specs, d, batch_size=3, **_kw("IL"))
+    assert [o.status for o in out] == ["complete", "failed", "complete"]
+    assert "sensor fault at step 10" in out[1].error
+    log = open_log(tmp_path / "m1.mcap")
+    assert log.status == "failed" and "sensor fault" in log.error and log.steps_recorded == 10
+    for i, seed in ((0, 1), (2, 3)):
+        _single_log(tmp_path / f"s{i}.mcap", sc, d, seed, "IL", None)
+    single = open_log(tmp_path / "s0.mcap")
+    np.testing.assert_array_equal(open_log(tmp_path / "m0.mcap")["/vehicles/measurement"]["z_phi"],
+                                  single["/vehicles/measurement"]["z_phi"])
+
+
+def test_batch_size_and_memory_budget():
+    assert batch_size_for(10, n_steps=176, n_sites=8, n_states=24, batch_size=3) == 3
+    assert batch_size_for(2, n_steps=176, n_sites=8, n_states=24, batch_size=64) == 2
+    from recorders.batch import mission_bytes
+
+    per = mission_bytes(176, 8, 24, own_covariance=True)
+    size = batch_size_for(1000, n_steps=176, n_sites=8, n_states=24, memory_bytes=10 * per)
+    assert size == 10 and size * per <= 10 * per
+    with pytest.raises(PursuitError, match="batch_size"):
+        batch_size_for(3, n_steps=1, n_sites=1, n_states=1, batch_size=0)
+
+
+def test_bad_inputs_are_named(sc):
+    d = _design(sc, "naive")
+    with pytest.raises(PursuitError, match="seed"):
+        run_batch([sc], d, seeds=[-1], **_kw("IL"))
+    with pytest.raises(PursuitError, match="2 scenarios but 1 seeds"):
+        run_batch([sc, sc], d, seeds=[1], **_kw("IL"))
+    with pytest.raises(PursuitError, match="r_phi"):
+        run_batch([sc], d, seeds=[1], channel="IL", alpha=ALPHA, beta=BETA, r_phi=float("nan"))
+    with pytest.raises(PursuitError, match="no log path"):
+        record_batch([MissionSpec(sc, 1)], d, **_kw("IL"))
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    sys.path.insert(0, sys.argv[2])
+    import numpy as np
+    from test_batch_child import build
+    from recorders.batch import MissionSpec, record_batch
+    from recorders import batch_recorder
+    sc, d, kw = build()
+    step = batch_recorder.BatchRecorder.step
+    def slow_step(self, t, **cols):
+        print("start", t, flush=True)
+        step(self, t, **cols)
+        print("done", t, flush=True)
+        time.sleep(0.002)
+    batch_recorder.BatchRecorder.step = slow_step
+    specs = [MissionSpec(sc, s, f"{sys.argv[1]}/m{s}.mcap") for s in range(6)]
+    record_batch(specs, d, batch_size=6, **kw)
+    """
+)
+_CHILD_SUPPORT = textwrap.dedent(
+    """
+    import sys
+    from test_mission import _scenario, ALPHA, BETA, R_PHI
+    from recorders.controllers import design_controller
+    def build():
+        sc = _scenario()
+        d = design_controller("naive", model=sc.model, local_model=sc.local_model, G=sc.G,
+                              r_phi=R_PHI, alpha=ALPHA, beta=BETA)
+        return sc, d, dict(channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI)
+    """
+)
+
+
+def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_path):
+    """A child records a batch of 6 missions and is SIGKILLed inside the recording of step 40.
+
+    Every log of the batch must read back as truncated with whole steps 0..k−1,
+    t_done + 1 ≤ k ≤ t_start + 1: at most the step in progress is lost, in each log.
+    """
+    from pursuit_replay.replay import TruncatedLogWarning
+
+    (tmp_path / "test_batch_child.py").write_text(_CHILD_SUPPORT)
+    tests_dir = os.path.dirname(__file__)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), tests_dir, *sys.path]))
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path), str(tmp_path)],
+                             stdout=subprocess.PIPE, text=True, env=env)
+    lines = []
+    assert child.stdout is not None
+    for line in child.stdout:
+        lines.append(line.split())
+        if line.startswith("start") and int(line.split()[1]) >= 40:
+            break
+    child.send_signal(signal.SIGKILL)
+    rest, _ = child.communicate(timeout=30)
+    lines += [ln.split() for ln in rest.splitlines()]
+    assert child.returncode == -signal.SIGKILL
+    t_start = max(int(t) for kind, t in lines if kind == "start")
+    t_done = max(int(t) for kind, t in lines if kind == "done")
+    assert 39 <= t_done < T - 1
+    for s in range(6):
+        with pytest.warns(TruncatedLogWarning):
+            log = open_log(tmp_path / f"m{s}.mcap")
+        assert log.truncated and log.status == "incomplete"
+        counts = set(log.message_counts.values())
+        assert len(counts) == 1, "every recovered step is whole"
+        k = counts.pop()
+        assert t_done + 1 <= k <= t_start + 1
