@@ -316,3 +316,63 @@ def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_p
         assert len(counts) == 1, "every recovered step is whole"
         k = counts.pop()
         assert t_done + 1 <= k <= t_start + 1
+
+
+TINY_RECIPE = """
+name = "chained-mass"
+seed = 7
+n_sites = 8
+controllers = ["loners", "naive", "mixed-loss"]
+record_field = false
+[dataset]
+source = "chained-mass"
+members = 28
+steps = 176
+seed = 0
+[split]
+identification = 25
+simulation = 3
+[noise]
+r_phi = [0.1, 1.0]
+"""
+
+
+def test_record_chunk_writes_the_logs_record_task_writes(tmp_path, monkeypatch):
+    """Today's recipe tasks through the batch adapter: the same file names; the same bytes for
+    lossy missions (naive, mixed-loss under IL); lossless ones byte-identical for every batch
+    size and equal to record_task's to round-off; the sweep's resume check accepts them all."""
+    from recorders import recipes
+    from recorders.batch import record_chunk, sweep_chunk
+    from recorders.commands.record import record_task
+    from recorders.scenarios import build_scenarios
+    from recorders.sweep import pending_tasks
+
+    monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY_RECIPE)
+    recipe = recipes.load_recipe(str(path))
+    tasks = recipes.expand(recipe)
+    sset = build_scenarios(recipe, instances=sorted({t.instance for t in tasks}))
+    for t in tasks:
+        single_threaded_blas(record_task)(t, sset, tmp_path / "single")
+    for bs in (1, 4):
+        out = record_chunk(tasks, sset, tmp_path / f"batch{bs}", batch_size=bs)
+        assert [o.status for o in out] == ["complete"] * len(tasks)
+    state = type("State", (), {"scenarios": sset})()
+    outcomes = sweep_chunk(state, tasks, tmp_path / "chunk")
+    assert [o.name for o in outcomes] == [t.filename for t in tasks]
+    assert {o.status for o in outcomes} == {"complete"}
+    for t in tasks:
+        single = (tmp_path / "single" / t.filename).read_bytes()
+        b1 = (tmp_path / "batch1" / t.filename).read_bytes()
+        assert (tmp_path / "batch4" / t.filename).read_bytes() == b1
+        assert (tmp_path / "chunk" / t.filename).read_bytes() == b1
+        if t.channel == "IL":
+            assert b1 == single, t.filename
+        else:
+            a, b = open_log(tmp_path / "single" / t.filename), open_log(tmp_path / "batch1" / t.filename)
+            assert a.config == b.config and a.status == b.status == "complete"
+            np.testing.assert_allclose(b["/frontal_points/estimate"]["p_tilde_hat"].values,
+                                       a["/frontal_points/estimate"]["p_tilde_hat"].values,
+                                       rtol=RTOL, atol=ATOL)
+    assert pending_tasks(tasks, tmp_path / "batch4") == []
