@@ -28,6 +28,7 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import functools
 import struct
 import zlib
 
@@ -64,10 +65,25 @@ _OP_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
 _OP_CHUNK_INDEX = int(Opcode.CHUNK_INDEX)
 
 
+@functools.lru_cache(maxsize=1)
+def _shared_zstd() -> Any:
+    """One zstd level-3 compressor for every log of a process: ``compress`` starts each frame
+    afresh (the same bytes as a compressor of one's own), and one context instead of one per
+    log keeps a batch's compression in cache (B contexts of ~1 MB each thrash it)."""
+    import zstandard
+
+    return zstandard.ZstdCompressor(level=3).compress
+
+
 class _StepWriter(Writer):
     """:class:`recorders.mcap_writer.Writer` with a fast path for the recorder's pattern: one
     step's messages, one per channel, forming one chunk of their own (the bytes of
     ``add_messages`` then ``flush`` on an empty chunk; tests/test_batch.py checks them)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if self._compression == "zstd":
+            self._compress = _shared_zstd()
 
     def write_step(self, log_time: int, sequence: int, messages: list[tuple[int, bytes]]) -> None:
         """``add_messages(log_time, log_time, sequence, messages)`` then ``flush()``."""

@@ -1,0 +1,312 @@
+"""Benchmark of the batched mission engine and recorder (:mod:`recorders.batch`, §6.2's study).
+
+``run(quick=False)`` returns JSON-able figures, each beside a baseline measured in the same run:
+
+* ``missions_per_s_unrecorded`` / ``missions_per_s_recorded``: 176-step, 8-vehicle chained-mass
+  missions of the study's mix (the seven §6.1 controllers, each under its paper channel, at
+  Rφ/mean(|G|)² = 0.82), batched, beside ``baseline_*``: the same missions one at a time
+  (:func:`recorders.mission.run_mission`, :class:`recorders.recorder.MissionRecorder`). Rates are
+  per CPU second of this process (``time.process_time``: one core), so other processes on a
+  shared machine distort them less than wall time would; per controller too;
+* ``recording``: the recorded rate for each candidate — zstd level 3 (the default: the bytes of a
+  single mission's log), lz4, no compression, and zstd with a chunk every 2 steps — and the
+  per-mission recording floor on one mission's own messages: mcap's ``Writer.add_message``
+  (mcap's own per-message cost, 64 KiB chunks, a flush per step, no compression), the project's
+  writer on the same, foxglove-sdk's Rust writer (``foxglove.open_mcap``, pre-encoded JSON), and
+  zstd level 3 / 1 and lz4 of the same step chunks' bytes;
+* ``study_s``: the whole §6.2 study (the three recipes, 10,000 missions) recorded through the
+  batched chunks on two workers and analyzed (wall clock, cached ensembles), with the peak RSS of
+  a worker; skipped with ``quick``. The baseline is the one-at-a-time engine's projected wall
+  time for the same missions (its measured CPU time per mission here × missions / 2 workers).
+
+Run ``python benchmarks/bench_batch.py [--quick] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["run", "main"]
+
+_MIX = ("non-reacting", "loners", "naive", "all-or-none", "mixed-loss", "lower-bound", "exact")
+_R_PHI_SCALED = 0.82
+
+
+def _setup() -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    from recorders.bench_mission import build_bench_scenario
+    from recorders.channels import PAPER_ALPHA, PAPER_BETA
+    from recorders.controllers import PAPER_PAIRING, design_controller
+
+    sc, _ = build_bench_scenario()
+    r_phi = _R_PHI_SCALED * sc.mean_abs_G**2
+    designs, kws = {}, {}
+    for name in _MIX:
+        designs[name] = design_controller(
+            name, model=sc.model, local_model=sc.local_model, exact=sc.exact, G=sc.G,
+            r_phi=r_phi, alpha=PAPER_ALPHA, beta=PAPER_BETA,
+        )
+        kws[name] = dict(channel=PAPER_PAIRING[name][1], alpha=PAPER_ALPHA, beta=PAPER_BETA,
+                         r_phi=r_phi)
+    return sc, designs, kws
+
+
+def _cpu(fn: Any) -> float:
+    c0 = time.process_time()
+    fn()
+    return time.process_time() - c0
+
+
+def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: Path,
+                    n_single: int, n_batch: int) -> dict[str, Any]:
+    from recorders.batch import MissionSpec, record_batch, run_batch
+    from recorders.mission import mission_attachments, mission_config, run_mission
+    from recorders.recorder import MissionRecorder, npz_bytes
+    from recorders.threads import single_threaded_blas
+
+    single = single_threaded_blas(run_mission)
+    per: dict[str, dict[str, float]] = {}
+    tot = {"single": 0.0, "single_rec": 0.0, "batch": 0.0, "batch_rec": 0.0}
+    for name in _MIX:
+        d, kw = designs[name], kws[name]
+        att = {"model.npz": npz_bytes("model.npz", mission_attachments(sc, d)["model.npz"])}
+        seeds = list(range(n_single))
+        s_cpu = _cpu(lambda: [single(sc, d, seed=s, **kw) for s in seeds]) / n_single
+
+        def single_rec() -> None:
+            for s in seeds:
+                cfg = mission_config(sc, d, seed=s, **kw)
+                with MissionRecorder(tmp / f"s-{name}-{s}.mcap", cfg, attachments=att) as rec:
+                    single(sc, d, seed=s, recorder=rec, **kw)
+
+        sr_cpu = _cpu(single_rec) / n_single
+        bseeds = list(range(n_batch))
+        b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, seeds=bseeds, **kw)) / n_batch
+        specs = [MissionSpec(sc, s, tmp / f"b-{name}-{s}.mcap") for s in bseeds]
+        br_cpu = _cpu(lambda: record_batch(specs, d, attachments=att, **kw)) / n_batch
+        per[name] = {
+            "channel": kw["channel"],
+            "batch_ms_unrecorded": round(b_cpu * 1e3, 3),
+            "baseline_ms_unrecorded": round(s_cpu * 1e3, 3),
+            "batch_ms_recorded": round(br_cpu * 1e3, 3),
+            "baseline_ms_recorded": round(sr_cpu * 1e3, 3),
+        }
+        tot["single"] += s_cpu
+        tot["single_rec"] += sr_cpu
+        tot["batch"] += b_cpu
+        tot["batch_rec"] += br_cpu
+    k = len(_MIX)
+    return {
+        "missions_per_s_unrecorded": round(k / tot["batch"], 1),
+        "baseline_missions_per_s_unrecorded": round(k / tot["single"], 1),
+        "missions_per_s_recorded": round(k / tot["batch_rec"], 1),
+        "baseline_missions_per_s_recorded": round(k / tot["single_rec"], 1),
+        "speedup_unrecorded": round(tot["single"] / tot["batch"], 2),
+        "speedup_recorded": round(tot["single_rec"] / tot["batch_rec"], 2),
+        "per_controller": per,
+        "goal": "≥ 300 recorded, ≥ 1000 unrecorded missions per CPU second",
+    }
+
+
+def _one_mission_steps(path: Path) -> list[list[tuple[int, int, bytes]]]:
+    """Each step's (channel, log_time, data) of a log, from mcap's own reader."""
+    from mcap.reader import make_reader
+
+    steps: dict[int, list[tuple[int, int, bytes]]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            steps.setdefault(message.sequence, []).append((channel.id, message.log_time,
+                                                           message.data))
+    return [steps[k] for k in sorted(steps)]
+
+
+def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: Path,
+                       n_batch: int, repeat: int) -> dict[str, Any]:
+    import lz4.frame
+    import zstandard
+    from mcap.writer import CompressionType, Writer as McapWriter
+
+    from pursuit_replay import schema
+    from recorders.batch import MissionSpec, record_batch, run_batch
+    from recorders.batch_recorder import _StepWriter
+    from recorders.mission import mission_attachments
+    from recorders.recorder import npz_bytes
+
+    name = "lower-bound"
+    d, kw = designs[name], kws[name]
+    att = {"model.npz": npz_bytes("model.npz", mission_attachments(sc, d)["model.npz"])}
+    seeds = list(range(n_batch))
+    out: dict[str, Any] = {"controller": name, "missions": n_batch}
+    unrec = min(_cpu(lambda: run_batch([sc] * n_batch, d, seeds=seeds, **kw))
+                for _ in range(repeat)) / n_batch
+    out["unrecorded_ms"] = round(unrec * 1e3, 3)
+    candidates = {"zstd3": ("zstd", 1), "lz4": ("lz4", 1), "none": ("none", 1),
+                  "zstd3_flush_every_2": ("zstd", 2)}
+    for label, (comp, every) in candidates.items():
+        best = np.inf
+        for r in range(repeat):
+            specs = [MissionSpec(sc, s, tmp / f"{label}-{r}-{s}.mcap") for s in seeds]
+            best = min(best, _cpu(lambda: record_batch(
+                specs, d, attachments=att, compression=comp, flush_every=every, **kw)))
+        ms = best / n_batch * 1e3
+        out[label] = {"recorded_ms": round(ms, 3), "recording_ms": round(ms - unrec * 1e3, 3),
+                      "missions_per_s_recorded": round(1e3 / ms, 1),
+                      "log_kB": round((tmp / f"{label}-0-0.mcap").stat().st_size / 1e3, 1)}
+    # floors on one mission's own messages
+    steps = _one_mission_steps(tmp / "zstd3-0-0.mcap")
+    n_msgs = sum(len(s) for s in steps)
+    topics = {i + 1: t for i, t in enumerate(schema.REQUIRED_TOPICS)}
+
+    def mcap_writer() -> None:
+        w = McapWriter(io.BytesIO(), chunk_size=64 * 1024, compression=CompressionType.NONE)
+        w.start()
+        for cid, topic in topics.items():
+            sid = w.register_schema(schema.schema_name(topic), "jsonschema",
+                                    schema.schema_bytes(topic))
+            w.register_channel(topic, "json", sid)
+        for s, msgs in enumerate(steps):
+            for cid, t_ns, data in msgs:
+                w.add_message(cid, t_ns, data, t_ns, s)
+            w.flush()
+        w.finish()
+
+    def own_writer() -> None:
+        w = _StepWriter(io.BytesIO(), chunk_size=64 * 1024, compression=CompressionType.NONE)
+        w.start()
+        for cid, topic in topics.items():
+            sid = w.register_schema(schema.schema_name(topic), "jsonschema",
+                                    schema.schema_bytes(topic))
+            w.register_channel(topic, "json", sid)
+        for s, msgs in enumerate(steps):
+            w.write_step(msgs[0][1], s, [(c, data) for c, _, data in msgs])
+        w.finish()
+
+    def foxglove_writer() -> None:
+        import foxglove
+        from foxglove.mcap import MCAPWriteOptions
+
+        ctx = foxglove.Context()
+        path = tmp / "foxglove.mcap"
+        writer = foxglove.open_mcap(path, allow_overwrite=True, context=ctx,
+                                    writer_options=MCAPWriteOptions(compression=None))
+        chans = {cid: foxglove.Channel(
+            topic, schema=foxglove.Schema(name=schema.schema_name(topic), encoding="jsonschema",
+                                          data=schema.schema_bytes(topic)),
+            message_encoding="json", context=ctx) for cid, topic in topics.items()}
+        for msgs in steps:
+            for cid, t_ns, data in msgs:
+                chans[cid].log(data, log_time=t_ns)
+            writer.flush()
+        writer.close()
+
+    chunks = [b"".join(data for _, _, data in msgs) for msgs in steps]
+    zc3 = zstandard.ZstdCompressor(level=3).compress
+    zc1 = zstandard.ZstdCompressor(level=1).compress
+    floors = {
+        "mcap_add_message": mcap_writer,
+        "own_writer": own_writer,
+        "foxglove_rust_writer": foxglove_writer,
+        "zstd3_per_step": lambda: [zc3(c) for c in chunks],
+        "zstd1_per_step": lambda: [zc1(c) for c in chunks],
+        "lz4_per_step": lambda: [lz4.frame.compress(c) for c in chunks],
+    }
+    res = {}
+    for label, fn in floors.items():
+        try:
+            best = min(_cpu(fn) for _ in range(repeat))
+        except Exception as exc:  # noqa: BLE001 - a candidate missing here is reported
+            res[label] = f"skipped: {type(exc).__name__}: {exc}"
+            continue
+        res[label] = {"ms_per_mission": round(best * 1e3, 3),
+                      "us_per_message": round(best / n_msgs * 1e6, 3)}
+    out["floors_one_mission"] = res
+    out["messages_per_mission"] = n_msgs
+    return out
+
+
+def _study(tmp: Path, workers: int = 2) -> dict[str, Any]:
+    from recorders import recipes, sweep
+    from recorders.batch import sweep_chunk
+
+    t0 = time.perf_counter()
+    n_tasks = 0
+    failures = 0
+    for name in ("chained-mass", "double-gyre", "kuroshio-front"):
+        recipe = recipes.load_recipe(name)
+        tasks = recipes.expand(recipe)
+        n_tasks += len(tasks)
+        out = tmp / "study"
+        out.mkdir(parents=True, exist_ok=True)
+        key = sweep._recipe_key(recipe)
+        needed = tuple(sorted({int(t.instance) for t in tasks}))
+        sweep._worker_state(sweep.WorkerSetup(sweep._sweep_setup, (recipe, needed, False), key))
+        chunks = sweep.plan_chunks(tasks, key=sweep._task_key, name=sweep._task_name,
+                                   workers=workers)
+        outcomes = sweep.run_chunks(
+            chunks, setup=sweep.WorkerSetup(sweep._sweep_setup, (recipe,), key),
+            chunk_function=sweep_chunk, out_dir=out, workers=workers, progress=False,
+        )
+        failures += sum(o.status != "complete" for o in outcomes)
+    t_rec = time.perf_counter() - t0
+    analysis, _ = sweep.analyze_folder(tmp / "study", workers=workers)
+    study_s = time.perf_counter() - t0
+    rss_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"study_s": round(study_s, 1), "record_s": round(t_rec, 1), "missions": n_tasks,
+            "failed": failures, "workers": workers,
+            "peak_rss_worker_MiB": round(rss_child, 1), "peak_rss_parent_MiB": round(rss_self, 1),
+            "goal": "≤ 60 s with cached ensembles"}
+
+
+def run(*, quick: bool = False) -> dict[str, Any]:
+    """The batch figures (see the module docstring); ``quick`` skips the study."""
+    sc, designs, kws = _setup()
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        fig: dict[str, Any] = {}
+        (tmp / "engine").mkdir()
+        fig["engine"] = _engine_figures(sc, designs, kws, tmp / "engine",
+                                        n_single=2 if quick else 4,
+                                        n_batch=32 if quick else 64)
+        (tmp / "rec").mkdir()
+        fig["recording"] = _recording_figures(sc, designs, kws, tmp / "rec",
+                                              n_batch=32 if quick else 64,
+                                              repeat=1 if quick else 3)
+        e = fig["engine"]
+        for k in ("missions_per_s_recorded", "baseline_missions_per_s_recorded",
+                  "missions_per_s_unrecorded", "baseline_missions_per_s_unrecorded"):
+            fig[k] = e[k]
+        if quick:
+            fig["study_s"] = None
+            fig["study"] = "skipped (quick)"
+        else:
+            st = _study(tmp)
+            fig["study"] = st
+            fig["study_s"] = st["study_s"]
+            per_ms = 1e3 / e["baseline_missions_per_s_recorded"]
+            fig["study"]["baseline_projected_s"] = round(st["missions"] * per_ms / 1e3 / 2, 1)
+    return fig
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python benchmarks/bench_batch.py",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="skip the whole study")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    fig = run(quick=args.quick)
+    print(json.dumps(fig, indent=None if args.json else 2, ensure_ascii=False))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
