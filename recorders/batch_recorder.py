@@ -84,66 +84,65 @@ class _StepWriter(Writer):
         super().__init__(*args, **kwargs)
         if self._compression == "zstd":
             self._compress = _shared_zstd()
+        self._fast_layout = (self._use_chunking and self._message_indexes
+                             and self._chunk_indexes)
+        self._step_packers: dict[int, tuple[Any, Any]] = {}
 
     def write_step(self, log_time: int, sequence: int, messages: list[tuple[int, bytes]]) -> None:
-        """``add_messages(log_time, log_time, sequence, messages)`` then ``flush()``."""
-        total = 0
-        for _, data in messages:
-            total += 31 + len(data)
-        if (self._chunk_parts or not self._use_chunking or not self._message_indexes
-                or not self._chunk_indexes or total > self._chunk_size
-                or len({c for c, _ in messages}) != len(messages)):
+        """``add_messages(log_time, log_time, sequence, messages)`` then ``flush()``.
+
+        ``messages`` holds at most one message per channel (a step of the recorder).
+        """
+        if (self._chunk_parts or not self._fast_layout
+                or sum(len(d) for _, d in messages) + 31 * len(messages) > self._chunk_size):
             self.add_messages(log_time, log_time, sequence, messages)
             self.flush()
             return
-        parts = []
-        offsets = []
+        chunk_start = self._pos
+        parts: list[bytes] = []
+        values: list[int] = []
+        counts = self._channel_message_counts
         off = 0
         for channel_id, data in messages:
-            parts.append(_MESSAGE_HEAD(_OP_MESSAGE, 22 + len(data), channel_id, sequence,
-                                       log_time, log_time))
-            parts.append(data)
-            offsets.append(off)
-            off += 31 + len(data)
+            n = len(data)
+            parts += (_MESSAGE_HEAD(_OP_MESSAGE, 22 + n, channel_id, sequence, log_time,
+                                    log_time), data)
+            values += (_OP_MESSAGE_INDEX, 22, channel_id, 16, log_time, off)
+            counts[channel_id] = counts.get(channel_id, 0) + 1
+            off += 31 + n
         chunk_data = b"".join(parts)
         if self._message_count == 0 or log_time < self._message_start_time:
             self._message_start_time = log_time
         if log_time > self._message_end_time:
             self._message_end_time = log_time
         self._chunk_count += 1
+        k = len(messages)
+        self._message_count += k
         compressed = self._compress(chunk_data) if self._compress is not None else chunk_data
         crc = _crc32(chunk_data) if self._enable_crcs else 0
         compression_str = self._compression_str
         body_len = 36 + len(compression_str) + len(compressed)
-        chunk_start = self._pos
         chunk_length = 9 + body_len
         head = self._chunk_head(_OP_CHUNK, body_len, log_time, log_time, off, crc,
                                 compression_str, len(compressed))
-        k = len(messages)
-        counts = self._channel_message_counts
-        values: list[int] = []
-        index_offsets: list[int] = []
         at = chunk_start + chunk_length
-        for (channel_id, _), o in zip(messages, offsets):
-            counts[channel_id] = counts.get(channel_id, 0) + 1
-            values += (_OP_MESSAGE_INDEX, 22, channel_id, 16, log_time, o)
-            index_offsets += (channel_id, at)
-            at += 31
-        self._message_count += k
-        indexes = _message_indexes_struct((2,) * k).pack(*values)
-        packer = self._chunk_index_structs.get(k)
-        if packer is None:
-            packer = self._chunk_index_structs[k] = struct.Struct(
-                f"<BQQQQQI{'HQ' * k}Q{len(compression_str)}sQQ"
+        index_offsets: list[int] = []
+        for i in range(k):
+            index_offsets += (values[6 * i + 2], at + 31 * i)
+        packers = self._step_packers.get(k)
+        if packers is None:
+            packers = self._step_packers[k] = (
+                _message_indexes_struct((2,) * k).pack,
+                struct.Struct(f"<BQQQQQI{'HQ' * k}Q{len(compression_str)}sQQ").pack,
             )
         self._chunk_index_records.append(
-            packer.pack(
+            packers[1](
                 _OP_CHUNK_INDEX, 60 + 10 * k + len(compression_str), log_time, log_time,
                 chunk_start, chunk_length, 10 * k, *index_offsets, 31 * k,
                 compression_str, len(compressed), off,
             )
         )
-        self._emit(b"".join((head, compressed, indexes)))
+        self._emit(b"".join((head, compressed, packers[0](*values))))
         self._stream.flush()
 
 
