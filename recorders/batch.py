@@ -919,11 +919,15 @@ def record_chunk(
     return outcomes  # type: ignore[return-value]
 
 
-def sweep_chunk(state: Any, tasks: Sequence[Any], out_dir: Path) -> list[Any]:
+def sweep_chunk(
+    state: Any, tasks: Sequence[Any], out_dir: Path, *, batch_size: int | None = None
+) -> list[Any]:
     """A chunk function for :func:`recorders.sweep.run_chunks` (the batched ``_sweep_chunk``):
     records a chunk's tasks with :func:`record_chunk` and reports one ``TaskOutcome`` each.
 
-    The chunk's CPU and wall time are shared evenly by its missions (they are flown together).
+    ``functools.partial(sweep_chunk, batch_size=B)`` sets the batch size (it pickles by
+    reference, for pool and Dask workers). The chunk's CPU and wall time are shared evenly by
+    its missions (they are flown together).
     """
     import time
 
@@ -931,7 +935,7 @@ def sweep_chunk(state: Any, tasks: Sequence[Any], out_dir: Path) -> list[Any]:
 
     who = f"pid:{os.getpid()}"
     t0, c0 = time.perf_counter(), time.process_time()
-    res = record_chunk(list(tasks), state.scenarios, out_dir)
+    res = record_chunk(list(tasks), state.scenarios, out_dir, batch_size=batch_size)
     n = max(1, len(res))
     wall, cpu = (time.perf_counter() - t0) / n, (time.process_time() - c0) / n
     return [TaskOutcome(t.filename, o.status, o.error, wall, who, cpu)  # type: ignore[arg-type]
