@@ -47,7 +47,13 @@ def _setup() -> tuple[Any, dict[str, Any], dict[str, Any]]:
     from recorders.channels import PAPER_ALPHA, PAPER_BETA
     from recorders.controllers import PAPER_PAIRING, design_controller
 
+    from recorders.mission import Scenario
+    from recorders.scenarios import ChainedMassField
+
     sc, _ = build_bench_scenario()
+    # the study's measurement function (a ScenarioSet's): the same ramp Φ + G_j (q̃_j − p̃_j)
+    sc = Scenario(**{**sc.__dict__, "measure": ChainedMassField(
+        sc.level, sc.G, sc.p_bar, sc.g_n, sc.truth_p_tilde)})
     r_phi = _R_PHI_SCALED * sc.mean_abs_G**2
     designs, kws = {}, {}
     for name in _MIX:
@@ -237,9 +243,11 @@ def _study(tmp: Path, workers: int = 2) -> dict[str, Any]:
     from recorders import recipes, sweep
     from recorders.batch import sweep_chunk
 
+    ru0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     n_tasks = 0
     failures = 0
+    cpu_s = 0.0
     for name in ("chained-mass", "double-gyre", "kuroshio-front"):
         recipe = recipes.load_recipe(name)
         tasks = recipes.expand(recipe)
@@ -256,12 +264,17 @@ def _study(tmp: Path, workers: int = 2) -> dict[str, Any]:
             chunk_function=sweep_chunk, out_dir=out, workers=workers, progress=False,
         )
         failures += sum(o.status != "complete" for o in outcomes)
+        cpu_s += sum(o.cpu_s for o in outcomes)
     t_rec = time.perf_counter() - t0
     analysis, _ = sweep.analyze_folder(tmp / "study", workers=workers)
     study_s = time.perf_counter() - t0
     rss_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    ru1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    total_cpu = sum(b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime for a, b in zip(ru0, ru1))
     return {"study_s": round(study_s, 1), "record_s": round(t_rec, 1), "missions": n_tasks,
+            "mission_cpu_s": round(cpu_s, 1), "study_cpu_s": round(total_cpu, 1),
+            "study_cpu_s_per_worker": round(total_cpu / workers, 1),
             "failed": failures, "workers": workers,
             "peak_rss_worker_MiB": round(rss_child, 1), "peak_rss_parent_MiB": round(rss_self, 1),
             "goal": "≤ 60 s with cached ensembles"}

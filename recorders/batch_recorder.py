@@ -28,8 +28,8 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import functools
 import struct
+import threading
 import zlib
 
 import numpy as np
@@ -65,14 +65,20 @@ _OP_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
 _OP_CHUNK_INDEX = int(Opcode.CHUNK_INDEX)
 
 
-@functools.lru_cache(maxsize=1)
-def _shared_zstd() -> Any:
-    """One zstd level-3 compressor for every log of a process: ``compress`` starts each frame
-    afresh (the same bytes as a compressor of one's own), and one context instead of one per
-    log keeps a batch's compression in cache (B contexts of ~1 MB each thrash it)."""
-    import zstandard
+_LOCAL = threading.local()
 
-    return zstandard.ZstdCompressor(level=3).compress
+
+def _shared_zstd() -> Any:
+    """One zstd level-3 compressor per thread for every log it writes: ``compress`` starts each
+    frame afresh (the same bytes as a compressor of one's own), and one context instead of one
+    per log keeps a batch's compression in cache (B contexts of ~1 MB each thrash it). Per
+    thread, because a compressor is not thread-safe (a Dask worker runs chunks in threads)."""
+    compress = getattr(_LOCAL, "zstd", None)
+    if compress is None:
+        import zstandard
+
+        compress = _LOCAL.zstd = zstandard.ZstdCompressor(level=3).compress
+    return compress
 
 
 class _StepWriter(Writer):
