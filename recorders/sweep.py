@@ -320,7 +320,7 @@ PRELOAD: tuple[str, ...] = (
     "recorders.recipes", "recorders.scenarios", "recorders.ensembles", "recorders.identification",
     "recorders.projector", "recorders.vehicles", "recorders.channels", "recorders.estimators",
     "recorders.controllers", "recorders.mission", "recorders.recorder",
-    "recorders.commands.record",
+    "recorders.commands.record", "recorders.batch", "recorders.batch_recorder",
 )
 
 #: every sweep worker runs its BLAS on one thread: missions are far too small to gain from more,
@@ -708,22 +708,12 @@ def _sweep_setup(
 
 
 def _sweep_chunk(state: _SweepState, tasks: Sequence[Any], out_dir: Path) -> list[TaskOutcome]:
-    """Record every mission of a chunk; one failure never stops the others."""
-    from recorders.commands.record import run_task
+    """Record every mission of a chunk, batched (:func:`recorders.batch.sweep_chunk`: the
+    chunk's missions of one design advance together, one log each, the same logs whatever the
+    batch size); one failure never stops the others."""
+    from recorders.batch import sweep_chunk
 
-    outcomes: list[TaskOutcome] = []
-    who = f"pid:{os.getpid()}"
-    for task in tasks:
-        t0, c0 = time.perf_counter(), time.process_time()
-        try:
-            run_task(task, state.scenarios, out_dir)
-        except Exception as exc:  # noqa: BLE001 - reported per task; its log says why
-            status, error = "failed", _failure_text(exc)
-        else:
-            status, error = "complete", None
-        outcomes.append(TaskOutcome(task.filename, status, error, time.perf_counter() - t0, who,
-                                    time.process_time() - c0))
-    return outcomes
+    return sweep_chunk(state, tasks, out_dir)
 
 
 def _log_is_done(task: Any, path: Path) -> bool:
