@@ -99,23 +99,27 @@ class _StepWriter(Writer):
 
         ``messages`` holds at most one message per channel (a step of the recorder).
         """
-        if (self._chunk_parts or not self._fast_layout
-                or sum(len(d) for _, d in messages) + 31 * len(messages) > self._chunk_size):
+        if self._chunk_parts or not self._fast_layout:
             self.add_messages(log_time, log_time, sequence, messages)
             self.flush()
             return
         chunk_start = self._pos
         parts: list[bytes] = []
         values: list[int] = []
-        counts = self._channel_message_counts
         off = 0
         for channel_id, data in messages:
             n = len(data)
             parts += (_MESSAGE_HEAD(_OP_MESSAGE, 22 + n, channel_id, sequence, log_time,
                                     log_time), data)
             values += (_OP_MESSAGE_INDEX, 22, channel_id, 16, log_time, off)
-            counts[channel_id] = counts.get(channel_id, 0) + 1
             off += 31 + n
+        if off > self._chunk_size:  # a step larger than a chunk: the general path
+            self.add_messages(log_time, log_time, sequence, messages)
+            self.flush()
+            return
+        counts = self._channel_message_counts
+        for channel_id, _ in messages:
+            counts[channel_id] = counts.get(channel_id, 0) + 1
         chunk_data = b"".join(parts)
         if self._message_count == 0 or log_time < self._message_start_time:
             self._message_start_time = log_time
