@@ -239,21 +239,36 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     return out
 
 
-def _study(tmp: Path, workers: int = 2) -> dict[str, Any]:
-    from recorders import recipes, sweep
+def _chunk_with_rss(state: Any, tasks: Any, out_dir: Path) -> list[Any]:
+    """:func:`recorders.batch.sweep_chunk`, and the worker's peak RSS in each outcome's
+    ``worker`` text (``pid:N maxrss_kib:M``)."""
+    import dataclasses
+
     from recorders.batch import sweep_chunk
 
-    ru0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    outcomes = sweep_chunk(state, tasks, out_dir)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return [dataclasses.replace(o, worker=f"{o.worker} maxrss_kib:{rss}") for o in outcomes]
+
+
+def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
+        "chained-mass", "double-gyre", "kuroshio-front"), instances: int | None = None,
+) -> dict[str, Any]:
+    """The §6.2 study through batched chunks on ``workers`` pool processes, then analyzed."""
+    from recorders import recipes, sweep
+
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n_tasks = 0
     failures = 0
     cpu_s = 0.0
-    for name in ("chained-mass", "double-gyre", "kuroshio-front"):
-        recipe = recipes.load_recipe(name)
+    rss_kib = 0
+    out = tmp / "study"
+    out.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        recipe = recipes.apply_overrides(recipes.load_recipe(name), instances=instances)
         tasks = recipes.expand(recipe)
         n_tasks += len(tasks)
-        out = tmp / "study"
-        out.mkdir(parents=True, exist_ok=True)
         key = sweep._recipe_key(recipe)
         needed = tuple(sorted({int(t.instance) for t in tasks}))
         sweep._worker_state(sweep.WorkerSetup(sweep._sweep_setup, (recipe, needed, False), key))
@@ -261,22 +276,24 @@ def _study(tmp: Path, workers: int = 2) -> dict[str, Any]:
                                    workers=workers)
         outcomes = sweep.run_chunks(
             chunks, setup=sweep.WorkerSetup(sweep._sweep_setup, (recipe,), key),
-            chunk_function=sweep_chunk, out_dir=out, workers=workers, progress=False,
+            chunk_function=_chunk_with_rss, out_dir=out, workers=workers, progress=False,
         )
         failures += sum(o.status != "complete" for o in outcomes)
         cpu_s += sum(o.cpu_s for o in outcomes)
+        for o in outcomes:
+            if "maxrss_kib:" in o.worker:
+                rss_kib = max(rss_kib, int(o.worker.rsplit("maxrss_kib:", 1)[1]))
     t_rec = time.perf_counter() - t0
-    analysis, _ = sweep.analyze_folder(tmp / "study", workers=workers)
+    sweep.analyze_folder(out, workers=workers)
     study_s = time.perf_counter() - t0
-    rss_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    ru1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    total_cpu = sum(b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime for a, b in zip(ru0, ru1))
     return {"study_s": round(study_s, 1), "record_s": round(t_rec, 1), "missions": n_tasks,
-            "mission_cpu_s": round(cpu_s, 1), "study_cpu_s": round(total_cpu, 1),
-            "study_cpu_s_per_worker": round(total_cpu / workers, 1),
             "failed": failures, "workers": workers,
-            "peak_rss_worker_MiB": round(rss_child, 1), "peak_rss_parent_MiB": round(rss_self, 1),
+            "mission_cpu_s": round(cpu_s, 1),
+            "mission_cpu_s_per_worker": round(cpu_s / workers, 1),
+            "parent_cpu_s": round(time.process_time() - c0, 1),
+            "peak_rss_worker_MiB": round(rss_kib / 1024, 1),
+            "peak_rss_parent_MiB": round(
+                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "goal": "≤ 60 s with cached ensembles"}
 
 
@@ -305,8 +322,11 @@ def run(*, quick: bool = False) -> dict[str, Any]:
             st = _study(tmp)
             fig["study"] = st
             fig["study_s"] = st["study_s"]
-            per_ms = 1e3 / e["baseline_missions_per_s_recorded"]
-            fig["study"]["baseline_projected_s"] = round(st["missions"] * per_ms / 1e3 / 2, 1)
+            # the one-at-a-time engine on the same missions, from its CPU cost per recorded
+            # mission measured above (the study's mix), over two workers
+            per_s = 1.0 / e["baseline_missions_per_s_recorded"]
+            fig["study"]["baseline_mission_cpu_s_per_worker"] = round(
+                st["missions"] * per_s / 2, 1)
     return fig
 
 
