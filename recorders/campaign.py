@@ -504,30 +504,126 @@ class Campaign:
         return path, result
 
     def run_tasks(
-        self, tasks: Sequence[MissionTask], out_dir: str | os.PathLike[str]
+        self,
+        tasks: Sequence[MissionTask],
+        out_dir: str | os.PathLike[str],
+        *,
+        batch_size: int | None = None,
     ) -> list[TaskOutcome]:
         """Record every task (a chunk sharing one design, typically); one outcome per task.
 
-        A mission that raises is reported ``failed`` and never stops the others; a failure of
-        the environment (disk full, a file-size limit) stops the chunk and propagates.
+        The tasks are grouped by design (controller and noise level) and each group is flown
+        by the batched engine (:func:`recorders.batch.record_batch`: ``batch_size`` missions
+        advance together; ``None`` picks it from a memory budget,
+        :func:`recorders.batch.batch_size_for`). Each mission keeps its own covariance
+        recursion, so every log is byte for byte the one :meth:`record` writes, whatever the
+        batch size. Each log is written to its temporary name and renamed into place, as
+        :func:`record_mission` does. A batch that raises is flown again mission by mission, so
+        a mission that raises is reported ``failed`` (its log says why) and never stops the
+        others; a failure of the environment (disk full, a file-size limit) stops the chunk,
+        removes its partial files and propagates.
         """
-        outcomes: list[TaskOutcome] = []
+        out = check_out_dir(out_dir)
+        tasks = list(tasks)
+        outcomes: list[TaskOutcome | None] = [None] * len(tasks)
+        groups: dict[tuple[str, float], list[int]] = {}
+        for i, task in enumerate(tasks):
+            groups.setdefault((task.controller, float(task.r_phi_scaled)), []).append(i)
+        for members in groups.values():
+            done = self._run_batched([tasks[i] for i in members], out, batch_size)
+            for i, o in zip(members, done):
+                outcomes[i] = o
+        return outcomes  # type: ignore[return-value]
+
+    def _run_batched(
+        self, tasks: list[MissionTask], out: Path, batch_size: int | None
+    ) -> list[TaskOutcome]:
+        """Fly tasks of one design with :func:`recorders.batch.record_batch` (see
+        :meth:`run_tasks`); a task that cannot even be set up (its scenario, its spec) is
+        flown alone by :meth:`_run_one`, which reports it."""
+        from pursuit_replay import schema
+
+        from .batch import BatchMission, record_batch
+
         who = f"pid:{os.getpid()}"
-        for task in tasks:
-            t0, c0 = time.perf_counter(), time.process_time()
-            rms = None
-            try:
-                _, result = self.record(task, out_dir)
-            except Exception as exc:  # noqa: BLE001 - reported per task; its log says why
-                if is_environment_error(exc):
-                    raise
-                status, error = "failed", _failure_text(exc)
+        t0, c0 = time.perf_counter(), time.process_time()
+        outcomes: dict[int, TaskOutcome] = {}
+        ready: list[tuple[int, MissionTask, Path, Path]] = []
+        missions: list[BatchMission] = []
+        try:
+            design = self.design(tasks[0].controller, tasks[0].r_phi_scaled)
+            blob, _ = self.attachment(tasks[0])
+        except Exception as exc:  # noqa: BLE001 - no design: every task fails alike
+            if is_environment_error(exc):
+                raise
+            return [self._run_one(t, out) for t in tasks]
+        try:
+            for i, task in enumerate(tasks):
+                try:
+                    target = _safe_target(out, task.filename)
+                    scenario = self.scenario(task.instance)
+                    spec = self.spec(task)
+                    config = mission_config(scenario, design, spec)
+                    config.update(self.extra_config(task))
+                except Exception as exc:  # noqa: BLE001 - reported per task
+                    if is_environment_error(exc):
+                        raise
+                    outcomes[i] = self._failed(task, exc, who)
+                    continue
+                tmp = _partial_name(target)
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL
+                             | getattr(os, "O_NOFOLLOW", 0), 0o644)
+                os.close(fd)
+                ready.append((i, task, target, tmp))
+                missions.append(BatchMission(scenario, spec, tmp, config))
+            results = record_batch(
+                missions, design, attachments={schema.MODEL_ATTACHMENT: blob},
+                record_field=self.recipe.record_field, batch_size=batch_size,
+                share_covariance=False, keep_results=True, error_text=_failure_text,
+            ) if missions else []
+        except BaseException as exc:
+            for *_, tmp in ready:
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+            if isinstance(exc, Exception) and not is_environment_error(exc):
+                # the batch could not start (a check before any mission flew): one by one
+                return [outcomes[i] if i in outcomes else self._run_one(t, out)
+                        for i, t in enumerate(tasks)]
+            raise
+        n = max(1, len(ready))
+        wall, cpu = (time.perf_counter() - t0) / n, (time.process_time() - c0) / n
+        ident = self.scenario_set().identification_rms
+        for (i, task, target, tmp), res in zip(ready, results):
+            if res.status == "complete":
+                os.replace(tmp, target)
+                rms = res.result.estimation_rms / ident if res.result is not None else None
+                outcomes[i] = TaskOutcome(task.filename, "complete", None, wall, who, cpu, rms)
             else:
-                status, error = "complete", None
-                rms = result.estimation_rms / self.scenario_set().identification_rms
-            outcomes.append(TaskOutcome(task.filename, status, error, time.perf_counter() - t0,
-                                        who, time.process_time() - c0, rms))
-        return outcomes
+                if tmp.is_file():  # a closed log that says why the mission failed
+                    os.replace(tmp, target)
+                outcomes[i] = TaskOutcome(task.filename, "failed", res.error, wall, who, cpu)
+        return [outcomes[i] for i in range(len(tasks))]
+
+    def _run_one(self, task: MissionTask, out: Path) -> TaskOutcome:
+        """One task through :meth:`record` (:func:`record_mission`), reported as an outcome."""
+        who = f"pid:{os.getpid()}"
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            _, result = self.record(task, out)
+        except Exception as exc:  # noqa: BLE001 - reported per task; its log says why
+            if is_environment_error(exc):
+                raise
+            return self._failed(task, exc, who, t0, c0)
+        return TaskOutcome(task.filename, "complete", None, time.perf_counter() - t0, who,
+                           time.process_time() - c0,
+                           result.estimation_rms / self.scenario_set().identification_rms)
+
+    @staticmethod
+    def _failed(task: MissionTask, exc: BaseException, who: str, t0: float | None = None,
+                c0: float | None = None) -> TaskOutcome:
+        wall = 0.0 if t0 is None else time.perf_counter() - t0
+        cpu = 0.0 if c0 is None else time.process_time() - c0
+        return TaskOutcome(task.filename, "failed", _failure_text(exc), wall, who, cpu)
 
     # -- resume ------------------------------------------------------------------------------
     def _static_mismatch(self, task: MissionTask, cfg: dict[str, Any]) -> str | None:

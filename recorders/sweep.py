@@ -46,6 +46,7 @@ tracking dynamic ocean features. *Methods in Oceanography* 10, 21–43, §6.2.2 
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import shutil
 import signal
@@ -347,6 +348,7 @@ PRELOAD: tuple[str, ...] = (
     "recorders.recipes", "recorders.scenarios", "recorders.ensembles", "recorders.identification",
     "recorders.projector", "recorders.vehicles", "recorders.channels", "recorders.estimators",
     "recorders.controllers", "recorders.mission", "recorders.recorder", "recorders.campaign",
+    "recorders.batch", "recorders.batch_recorder",
 )
 
 #: every sweep worker runs its BLAS on one thread: missions are far too small to gain from more,
@@ -723,9 +725,13 @@ def _sweep_setup(
     return campaign
 
 
-def _sweep_chunk(state: Campaign, tasks: Sequence[Any], out_dir: Path) -> list[TaskOutcome]:
-    """Record every mission of a chunk (one design): :meth:`Campaign.run_tasks`."""
-    return state.run_tasks(tasks, out_dir)
+def _sweep_chunk(
+    state: Campaign, tasks: Sequence[Any], out_dir: Path, *, batch_size: int | None = None
+) -> list[TaskOutcome]:
+    """Record every mission of a chunk (one design), batched: :meth:`Campaign.run_tasks`
+    (``functools.partial(_sweep_chunk, batch_size=B)`` pickles by reference, for pool and Dask
+    workers)."""
+    return state.run_tasks(tasks, out_dir, batch_size=batch_size)
 
 
 def _task_key(task: Any) -> tuple[Any, ...]:
@@ -751,6 +757,7 @@ def run_sweep(
     max_chunk: int = MAX_CHUNK,
     max_missions: int | None = None,
     yes: bool = False,
+    batch_size: int | None = None,
 ) -> SweepResult:
     """Record every mission of a recipe that has no complete log yet, then analyze the logs.
 
@@ -786,6 +793,9 @@ def run_sweep(
         (:func:`recorders.campaign.check_mission_count`); ``None``: no limit.
     yes : bool
         Run however many missions the recipe expands to.
+    batch_size : int, optional
+        Missions a worker flies together (:func:`recorders.batch.record_batch`); ``None``
+        picks it from a memory budget. The logs do not depend on it.
 
     Returns
     -------
@@ -805,6 +815,9 @@ def run_sweep(
     )
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
         raise RecipeError(f"workers must be a positive integer, got {workers!r}")
+    if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int)
+                                   or batch_size < 1):
+        raise RecipeError(f"batch size must be a positive integer, got {batch_size!r}")
     if scheduler is not None:
         scheduler = check_scheduler_address(scheduler)
     n_workers = 0 if scheduler is not None else (default_workers() if workers is None else int(workers))
@@ -816,12 +829,13 @@ def run_sweep(
 
     with lock_folder(out, command="sweep"):
         return _sweep_locked(recipe, out, n_workers=n_workers, scheduler=scheduler,
-                             progress=progress, analyze=analyze, max_chunk=max_chunk)
+                             progress=progress, analyze=analyze, max_chunk=max_chunk,
+                             batch_size=batch_size)
 
 
 def _sweep_locked(
     recipe: Any, out: Path, *, n_workers: int, scheduler: str | None, progress: bool,
-    analyze: bool, max_chunk: int,
+    analyze: bool, max_chunk: int, batch_size: int | None = None,
 ) -> SweepResult:
     from recorders import recipes as _recipes
 
@@ -850,7 +864,8 @@ def _sweep_locked(
         outcomes = run_chunks(
             chunks,
             setup=WorkerSetup(_sweep_setup, (recipe,), key),
-            chunk_function=_sweep_chunk,
+            chunk_function=(_sweep_chunk if batch_size is None
+                            else functools.partial(_sweep_chunk, batch_size=batch_size)),
             out_dir=out,
             workers=n_workers or None,
             scheduler=scheduler,
