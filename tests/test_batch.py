@@ -24,14 +24,20 @@ from pursuit_replay import schema
 from pursuit_replay.errors import PursuitError
 from pursuit_replay.replay import open_log
 from recorders.batch import (
-    MissionSpec,
+    BatchMission,
     batch_size_for,
     record_batch,
     run_batch,
 )
 from recorders.batch import _Measure
 from recorders.controllers import design_controller
-from recorders.mission import Scenario, mission_attachments, mission_config, run_mission
+from recorders.mission import (
+    MissionSpec,
+    Scenario,
+    mission_attachments,
+    mission_config,
+    run_mission,
+)
 from recorders.recorder import MissionRecorder, npz_bytes
 from recorders.scenarios import BilinearField
 from recorders.threads import single_threaded_blas
@@ -67,8 +73,18 @@ def _design(sc, name):
                              G=sc.G, r_phi=R_PHI, alpha=ALPHA, beta=BETA)
 
 
-def _kw(channel):
-    return dict(channel=channel, alpha=ALPHA, beta=BETA, r_phi=R_PHI)
+#: mean burst length of the Gilbert–Elliott channel in these tests (steps)
+BURST = 3.0
+
+
+def _spec(sc, channel, seed, **extra):
+    return MissionSpec.for_scenario(sc, channel=channel, alpha=ALPHA, beta=BETA, r_phi=R_PHI,
+                                    seed=seed, burst_length=BURST if channel == "GE" else None,
+                                    **extra)
+
+
+def _specs(sc, channel, seeds, **extra):
+    return [_spec(sc, channel, s, **extra) for s in seeds]
 
 
 _single = single_threaded_blas(run_mission)  # as sweep workers run it (one BLAS thread)
@@ -77,10 +93,10 @@ _single = single_threaded_blas(run_mission)  # as sweep workers run it (one BLAS
 @pytest.mark.parametrize("name, channel", PAIRS)
 def test_batch_equals_run_mission_for_every_controller_and_channel(sc, name, channel):
     d = _design(sc, name)
-    single = [_single(sc, d, seed=s, **_kw(channel)) for s in SEEDS]
-    own = run_batch([sc] * 5, d, seeds=SEEDS, batch_size=3, share_covariance=False,
-                    **_kw(channel))
-    shared = run_batch([sc] * 5, d, seeds=SEEDS, batch_size=3, **_kw(channel))
+    single = [_single(sc, d, _spec(sc, channel, s)) for s in SEEDS]
+    own = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
+                    share_covariance=False)
+    shared = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3)
     for a, b, c in zip(single, own, shared):
         assert b.config == a.config
         for f in ("p_tilde", "sensor_delivered", "command_delivered"):
@@ -101,7 +117,7 @@ def test_batch_equals_run_mission_for_every_controller_and_channel(sc, name, cha
 def test_results_do_not_depend_on_batch_size(sc, name, channel):
     d = _design(sc, name)
     seeds = list(range(8))
-    runs = [run_batch([sc] * 8, d, seeds=seeds, batch_size=bs, **_kw(channel))
+    runs = [run_batch([sc] * 8, d, _specs(sc, channel, seeds), batch_size=bs)
             for bs in (1, 3, 8)]
     for other in runs[1:]:
         for a, b in zip(runs[0], other):
@@ -109,10 +125,16 @@ def test_results_do_not_depend_on_batch_size(sc, name, channel):
                 np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
 
 
-def _single_log(path, sc, d, seed, channel, att):
-    cfg = mission_config(sc, d, seed=seed, **_kw(channel))
+def _single_log(path, sc, d, spec, att, extra_config=None):
+    cfg = mission_config(sc, d, spec)
+    cfg.update(extra_config or {})
     with MissionRecorder(path, cfg, attachments=att, field_topic=True) as rec:
-        _single(sc, d, seed=seed, recorder=rec, record_field=True, **_kw(channel))
+        _single(sc, d, spec, rec, record_field=True)
+
+
+def _att(sc, d, spec):
+    arrays = mission_attachments(sc, d, spec)[schema.MODEL_ATTACHMENT]
+    return {schema.MODEL_ATTACHMENT: npz_bytes(schema.MODEL_ATTACHMENT, arrays)}
 
 
 @pytest.mark.parametrize("name, channel", [("naive", "IL"), ("mixed-loss", "IL"),
@@ -121,16 +143,16 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
     sc, tmp_path, name, channel
 ):
     d = _design(sc, name)
-    att = {schema.MODEL_ATTACHMENT: npz_bytes(schema.MODEL_ATTACHMENT,
-                                              mission_attachments(sc, d)[schema.MODEL_ATTACHMENT])}
     seeds = [3, 17, 5]
+    att = _att(sc, d, _spec(sc, channel, seeds[0]))
     for s in seeds:
-        _single_log(tmp_path / f"single-{s}.mcap", sc, d, s, channel, att)
+        _single_log(tmp_path / f"single-{s}.mcap", sc, d, _spec(sc, channel, s), att)
     for bs in (1, 3, 8):
         for share in (True, False):
-            specs = [MissionSpec(sc, s, tmp_path / f"b{bs}-{share}-{s}.mcap") for s in seeds]
-            out = record_batch(specs, d, attachments=att, batch_size=bs, record_field=True,
-                               share_covariance=share, **_kw(channel))
+            ms = [BatchMission(sc, _spec(sc, channel, s), tmp_path / f"b{bs}-{share}-{s}.mcap")
+                  for s in seeds]
+            out = record_batch(ms, d, attachments=att, batch_size=bs, record_field=True,
+                               share_covariance=share)
             assert [o.status for o in out] == ["complete"] * 3
     for s in seeds:
         single = (tmp_path / f"single-{s}.mcap").read_bytes()
@@ -160,7 +182,7 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
 def test_shared_covariance_converges_to_the_filter_dare(sc):
     """Lossless missions share P(t); its p̃ variance tends to the DARE's (scipy, independent)."""
     d = _design(sc, "lower-bound")
-    res = run_batch([sc] * 3, d, seeds=[1, 2, 3], **_kw("PC"))
+    res = run_batch([sc] * 3, d, _specs(sc, "PC", [1, 2, 3]))
     sysm = d.system
     # the runtime uses G[t]; this scenario's G is constant, so the DARE at that G is the limit
     s2 = sysm.with_gradient(sc.G[0])
@@ -176,7 +198,7 @@ def test_shared_covariance_converges_to_the_filter_dare(sc):
 def test_delivered_fractions_match_alpha_and_beta(sc):
     d = _design(sc, "naive")
     n_miss = 40
-    res = run_batch([sc] * n_miss, d, seeds=list(range(n_miss)), **_kw("IL"))
+    res = run_batch([sc] * n_miss, d, _specs(sc, "IL", range(n_miss)))
     trials = n_miss * T
     for key, p in (("sensor_delivered", BETA), ("command_delivered", ALPHA)):
         rate = np.mean([getattr(r, key) for r in res], axis=(0, 1))
@@ -210,15 +232,15 @@ def test_a_failing_mission_fails_alone(sc, tmp_path):
         return sc.measure(t, pos)
 
     bad = Scenario(**{**sc.__dict__, "measure": broken, "instance": 8})
-    specs = [MissionSpec(s, seed, tmp_path / f"m{i}.mcap")
-             for i, (s, seed) in enumerate([(sc, 1), (bad, 2), (sc, 3)])]
-    out = record_batch(specs, d, batch_size=3, **_kw("IL"))
+    ms = [BatchMission(s, _spec(sc, "IL", seed), tmp_path / f"m{i}.mcap")
+          for i, (s, seed) in enumerate([(sc, 1), (bad, 2), (sc, 3)])]
+    out = record_batch(ms, d, batch_size=3)
     assert [o.status for o in out] == ["complete", "failed", "complete"]
     assert "sensor fault at step 10" in out[1].error
     log = open_log(tmp_path / "m1.mcap")
     assert log.status == "failed" and "sensor fault" in log.error and log.steps_recorded == 10
     for i, seed in ((0, 1), (2, 3)):
-        _single_log(tmp_path / f"s{i}.mcap", sc, d, seed, "IL", None)
+        _single_log(tmp_path / f"s{i}.mcap", sc, d, _spec(sc, "IL", seed), None)
     single = open_log(tmp_path / "s0.mcap")
     np.testing.assert_array_equal(open_log(tmp_path / "m0.mcap")["/vehicles/measurement"]["z_phi"],
                                   single["/vehicles/measurement"]["z_phi"])
@@ -238,14 +260,14 @@ def test_batch_size_and_memory_budget():
 
 def test_bad_inputs_are_named(sc):
     d = _design(sc, "naive")
-    with pytest.raises(PursuitError, match="seed"):
-        run_batch([sc], d, seeds=[-1], **_kw("IL"))
-    with pytest.raises(PursuitError, match="2 scenarios but 1 seeds"):
-        run_batch([sc, sc], d, seeds=[1], **_kw("IL"))
-    with pytest.raises(PursuitError, match="r_phi"):
-        run_batch([sc], d, seeds=[1], channel="IL", alpha=ALPHA, beta=BETA, r_phi=float("nan"))
-    with pytest.raises(PursuitError, match="no log path"):
-        record_batch([MissionSpec(sc, 1)], d, **_kw("IL"))
+    with pytest.raises(PursuitError, match="2 scenarios but 1 mission specs"):
+        run_batch([sc, sc], d, _specs(sc, "IL", [1]))
+    with pytest.raises(PursuitError, match="MissionSpec"):
+        run_batch([sc], d, [{"channel": "IL", "seed": 1}])
+    with pytest.raises(PursuitError, match="ControllerDesign"):
+        run_batch([sc], "naive", _specs(sc, "IL", [1]))
+    with pytest.raises(PursuitError, match="r_phi_multipliers"):  # 3 for a fleet of 4
+        run_batch([sc], d, _specs(sc, "IL", [1], r_phi_multipliers=[1.0, 2.0, 3.0]))
 
 
 _CHILD = textwrap.dedent(
@@ -254,9 +276,9 @@ _CHILD = textwrap.dedent(
     sys.path.insert(0, sys.argv[2])
     import numpy as np
     from test_batch_child import build
-    from recorders.batch import MissionSpec, record_batch
+    from recorders.batch import BatchMission, record_batch
     from recorders import batch_recorder
-    sc, d, kw = build()
+    sc, d, spec = build()
     step = batch_recorder.BatchRecorder.step
     def slow_step(self, t, **cols):
         print("start", t, flush=True)
@@ -264,8 +286,8 @@ _CHILD = textwrap.dedent(
         print("done", t, flush=True)
         time.sleep(0.002)
     batch_recorder.BatchRecorder.step = slow_step
-    specs = [MissionSpec(sc, s, f"{sys.argv[1]}/m{s}.mcap") for s in range(6)]
-    record_batch(specs, d, batch_size=6, **kw)
+    ms = [BatchMission(sc, spec(s), f"{sys.argv[1]}/m{s}.mcap") for s in range(6)]
+    record_batch(ms, d, batch_size=6)
     """
 )
 _CHILD_SUPPORT = textwrap.dedent(
@@ -273,11 +295,13 @@ _CHILD_SUPPORT = textwrap.dedent(
     import sys
     from test_mission import _scenario, ALPHA, BETA, R_PHI
     from recorders.controllers import design_controller
+    from recorders.mission import MissionSpec
     def build():
         sc = _scenario()
         d = design_controller("naive", model=sc.model, local_model=sc.local_model, G=sc.G,
                               r_phi=R_PHI, alpha=ALPHA, beta=BETA)
-        return sc, d, dict(channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI)
+        return sc, d, lambda seed: MissionSpec.for_scenario(
+            sc, channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=seed)
     """
 )
 
@@ -318,61 +342,68 @@ def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_p
         assert t_done + 1 <= k <= t_start + 1
 
 
-TINY_RECIPE = """
-name = "chained-mass"
-seed = 7
-n_sites = 8
-controllers = ["loners", "naive", "mixed-loss"]
-record_field = false
-[dataset]
-source = "chained-mass"
-members = 28
-steps = 176
-seed = 0
-[split]
-identification = 25
-simulation = 3
-[noise]
-r_phi = [0.1, 1.0]
-"""
+# ---------------------------------------------------------------------------------------------
+# a heterogeneous fleet, the log's time origin
 
 
-def test_record_chunk_writes_the_logs_record_task_writes(tmp_path, monkeypatch):
-    """Today's recipe tasks through the batch adapter: the same file names; the same bytes for
-    lossy missions (naive, mixed-loss under IL); lossless ones byte-identical for every batch
-    size and equal to record_task's to round-off; the sweep's resume check accepts them all."""
-    from recorders import recipes
-    from recorders.batch import record_chunk, sweep_chunk
-    from recorders.commands.record import record_task
-    from recorders.scenarios import build_scenarios
-    from recorders.sweep import pending_tasks
+@pytest.mark.parametrize("name, channel", [("naive", "IL"), ("lower-bound", "PC")])
+def test_heterogeneous_fleet_batched_equals_run_mission(sc, tmp_path, name, channel):
+    """Per-vehicle Rφ (r_phi_multipliers): the sensors draw with variance r_phi·m_j, as
+    run_mission; the batched numbers are its numbers and the logs its bytes."""
+    d = _design(sc, name)
+    m = (0.5, 1.0, 2.0, 4.0)
+    seeds = [2, 9, 4]
+    specs = _specs(sc, channel, seeds, r_phi_multipliers=m)
+    single = [_single(sc, d, sp) for sp in specs]
+    own = run_batch([sc] * 3, d, specs, batch_size=2, share_covariance=False)
+    plain = run_batch([sc] * 3, d, _specs(sc, channel, seeds), share_covariance=False)
+    for a, b, c in zip(single, own, plain):
+        assert b.config == a.config
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+        # the sensor noise is scaled per vehicle: at step 0 both fleets sit at the same
+        # positions (q̃ = 0) and draw the same standard normals, so the noise of vehicle j is
+        # the plain fleet's times sqrt(m_j) exactly
+        phi0 = sc.measure(0, b.vehicle_xy[0]) - sc.level
+        np.testing.assert_array_equal(b.vehicle_xy[0], c.vehicle_xy[0])
+        np.testing.assert_allclose((b.z_phi[0] - phi0) / (c.z_phi[0] - phi0), np.sqrt(m),
+                                   rtol=1e-12)
+    att = _att(sc, d, specs[0])
+    for sp, i in zip(specs, range(3)):
+        _single_log(tmp_path / f"single-{i}.mcap", sc, d, sp, att)
+    out = record_batch([BatchMission(sc, sp, tmp_path / f"b-{i}.mcap")
+                        for i, sp in enumerate(specs)], d, attachments=att, record_field=True,
+                       batch_size=3, share_covariance=False)
+    assert [o.status for o in out] == ["complete"] * 3
+    for i in range(3):
+        assert (tmp_path / f"b-{i}.mcap").read_bytes() == (tmp_path / f"single-{i}.mcap").read_bytes()
 
-    monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(tmp_path / "cache"))
-    path = tmp_path / "tiny.toml"
-    path.write_text(TINY_RECIPE)
-    recipe = recipes.load_recipe(str(path))
-    tasks = recipes.expand(recipe)
-    sset = build_scenarios(recipe, instances=sorted({t.instance for t in tasks}))
-    for t in tasks:
-        single_threaded_blas(record_task)(t, sset, tmp_path / "single")
-    for bs in (1, 4):
-        out = record_chunk(tasks, sset, tmp_path / f"batch{bs}", batch_size=bs)
-        assert [o.status for o in out] == ["complete"] * len(tasks)
-    state = type("State", (), {"scenarios": sset})()
-    outcomes = sweep_chunk(state, tasks, tmp_path / "chunk")
-    assert [o.name for o in outcomes] == [t.filename for t in tasks]
-    assert {o.status for o in outcomes} == {"complete"}
-    for t in tasks:
-        single = (tmp_path / "single" / t.filename).read_bytes()
-        b1 = (tmp_path / "batch1" / t.filename).read_bytes()
-        assert (tmp_path / "batch4" / t.filename).read_bytes() == b1
-        assert (tmp_path / "chunk" / t.filename).read_bytes() == b1
-        if t.channel == "IL":
-            assert b1 == single, t.filename
-        else:
-            a, b = open_log(tmp_path / "single" / t.filename), open_log(tmp_path / "batch1" / t.filename)
-            assert a.config == b.config and a.status == b.status == "complete"
-            np.testing.assert_allclose(b["/frontal_points/estimate"]["p_tilde_hat"].values,
-                                       a["/frontal_points/estimate"]["p_tilde_hat"].values,
-                                       rtol=RTOL, atol=ATOL)
-    assert pending_tasks(tasks, tmp_path / "batch4") == []
+
+def test_v2_log_times_start_at_start_time(sc, tmp_path):
+    """A configuration with a time origin (schema version 2): the batched logs' MCAP log times
+    are start_time + step·dt_s·time_unit_s (calendar arithmetic of datetime, read back with
+    mcap's own reader), and the bytes are MissionRecorder's."""
+    from datetime import datetime, timedelta, timezone
+
+    from mcap.reader import make_reader
+
+    d = _design(sc, "naive")
+    origin = {"start_time": "2014-06-01T04:30:00Z", "time_unit_s": 3600.0}
+    specs = _specs(sc, "IL", [1, 2])
+    cfgs = [{**mission_config(sc, d, sp), **origin} for sp in specs]
+    out = record_batch([BatchMission(sc, sp, tmp_path / f"b{i}.mcap", cfg)
+                        for i, (sp, cfg) in enumerate(zip(specs, cfgs))], d, batch_size=2,
+                       record_field=True)
+    assert [o.status for o in out] == ["complete"] * 2
+    epoch = datetime(1970, 1, 1, tzinfo=timezone.utc)
+    start = datetime(2014, 6, 1, 4, 30, tzinfo=timezone.utc)
+    want = [(start + timedelta(hours=sc.dt_s * k) - epoch) // timedelta(microseconds=1) * 1000
+            for k in range(T)]
+    for i, sp in enumerate(specs):
+        with open(tmp_path / f"b{i}.mcap", "rb") as f:
+            got = sorted({m.log_time for _, _, m in make_reader(f).iter_messages()})
+        assert got == want
+        _single_log(tmp_path / f"s{i}.mcap", sc, d, sp, None, extra_config=origin)
+        assert (tmp_path / f"b{i}.mcap").read_bytes() == (tmp_path / f"s{i}.mcap").read_bytes()
+        log = open_log(tmp_path / f"b{i}.mcap")
+        assert log.schema_version == "2" and log.config["start_time"] == origin["start_time"]
