@@ -407,3 +407,179 @@ def test_v2_log_times_start_at_start_time(sc, tmp_path):
         assert (tmp_path / f"b{i}.mcap").read_bytes() == (tmp_path / f"s{i}.mcap").read_bytes()
         log = open_log(tmp_path / f"b{i}.mcap")
         assert log.schema_version == "2" and log.config["start_time"] == origin["start_time"]
+
+
+# ---------------------------------------------------------------------------------------------
+# the campaign: sweeps and records fly through the batched engine
+
+CAMPAIGN_RECIPE = """
+name = "chained-mass"
+seed = 7
+n_sites = 8
+controllers = ["loners", "naive", "all-or-none"]
+record_field = false
+start_time = 2014-06-01T00:00:00Z
+[dataset]
+source = "chained-mass"
+members = 28
+steps = 176
+seed = 0
+[split]
+identification = 25
+simulation = 3
+[noise]
+r_phi = [0.1, 1.0]
+"""
+N_CAMPAIGN = 2 * 3 * 3
+
+
+def _logs(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*.mcap"))}
+
+
+def _stats(folder):
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in sorted(folder.rglob("*.mcap"))}
+
+
+@pytest.fixture(scope="module")
+def campaign_ref(tmp_path_factory):
+    """A tiny recipe, its own scenario cache, and the one-at-a-time reference: every task
+    recorded by Campaign.record (run_mission + MissionRecorder), one BLAS thread as a worker."""
+    from recorders import recipes
+    from recorders.campaign import Campaign
+
+    root = tmp_path_factory.mktemp("campaign")
+    path = root / "tiny.toml"
+    path.write_text(CAMPAIGN_RECIPE)
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(root / "cache"))  # inherited by workers
+        camp = Campaign(recipes.load_recipe(str(path)))
+        assert len(camp.tasks) == N_CAMPAIGN
+        ref = root / "reference"
+
+        @single_threaded_blas
+        def record_all():
+            for t in camp.tasks:
+                camp.record(t, ref)
+
+        record_all()
+        yield {"recipe": path, "reference": ref, "root": root, "tasks": camp.tasks}
+
+
+def test_sweep_logs_are_identical_whatever_the_batch_size_and_worker_count(campaign_ref, tmp_path):
+    """(1 worker, batch 1), (2 workers, batch 64) and a Dask LocalCluster of worker processes
+    (adaptive batch): every log is the one-at-a-time reference's, byte for byte."""
+    import distributed
+
+    from recorders.sweep import run_sweep
+
+    ref = _logs(campaign_ref["reference"])
+    assert len(ref) == N_CAMPAIGN
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+        for workers, batch in ((1, 1), (2, 64)):
+            out = tmp_path / f"w{workers}-b{batch}"
+            res = run_sweep(campaign_ref["recipe"], out_dir=out, workers=workers,
+                            batch_size=batch, progress=False, analyze=False)
+            assert (res.n_recorded, res.failures) == (N_CAMPAIGN, ())
+            assert _logs(out) == ref, (workers, batch)
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                      dashboard_address=":0") as cluster:
+            out = tmp_path / "dask"
+            res = run_sweep(campaign_ref["recipe"], out_dir=out, progress=False, analyze=False,
+                            scheduler=cluster.scheduler_address)
+        assert (res.n_recorded, res.failures) == (N_CAMPAIGN, ())
+        assert _logs(out) == ref
+
+
+def test_resume_reruns_only_missing_cut_or_failed_logs(campaign_ref, tmp_path):
+    """A deleted, a cut, a corrupt (CRC) and a failed log are recorded again, identical to the
+    reference; every other log keeps its bytes and its mtime."""
+    import shutil
+
+    from pursuit_replay.cli import main
+    from recorders.recorder import MissionRecorder
+
+    out = tmp_path / "logs"
+    shutil.copytree(campaign_ref["reference"], out)
+    names = sorted(_logs(out))
+    gone, cut, flip, failed = names[0], names[5], names[9], names[-1]
+    (out / gone).unlink()
+    p = out / cut
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    data = bytearray((out / flip).read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2 :][:8])
+    (out / flip).write_bytes(bytes(data))
+    config = open_log(out / failed).config
+    with pytest.raises(RuntimeError, match="boom"):
+        with MissionRecorder(out / failed, config):
+            raise RuntimeError("boom")
+    before = _stats(out)
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+        rc = main(["sweep", str(campaign_ref["recipe"]), "--out", str(out), "--workers", "1",
+                   "--batch", "3", "--no-progress", "--no-analyze"])
+    assert rc == 0
+    ref = _logs(campaign_ref["reference"])
+    assert _logs(out) == ref
+    after = _stats(out)
+    redone = {gone, cut, flip, failed}
+    for name, mtime in before.items():
+        if name not in redone:
+            assert after[name] == mtime, name
+    assert not list(out.rglob("*.partial"))
+
+
+def test_record_command_flies_the_batch_path(campaign_ref, tmp_path, monkeypatch, capsys):
+    """``record --batch 4`` writes the reference's bytes without ever calling the one-mission
+    path (Campaign.record is made to raise); ``--batch 0`` is one line, exit 2."""
+    from pursuit_replay.cli import main
+    from recorders.campaign import Campaign
+
+    def no(self, *a, **k):
+        raise AssertionError("Campaign.record called: not the batch path")
+
+    monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+    monkeypatch.setattr(Campaign, "record", no)
+    out = tmp_path / "rec"
+    assert single_threaded_blas(main)(["record", str(campaign_ref["recipe"]), "--out", str(out),
+                                       "--batch", "4"]) == 0
+    assert _logs(out) == _logs(campaign_ref["reference"])
+    capsys.readouterr()
+    assert main(["record", str(campaign_ref["recipe"]), "--out", str(out), "--batch", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--batch must be a positive integer" in err[0]
+
+
+def test_a_failing_mission_of_a_chunk_fails_alone_with_its_own_log(campaign_ref, tmp_path,
+                                                                    monkeypatch):
+    """One task's scenario raises mid-mission: run_tasks reports it failed, its log (at its
+    final name) says why, the chunk's other logs are the reference's; no partial file left."""
+    from recorders import recipes
+    from recorders.campaign import Campaign
+
+    monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+    camp = Campaign(recipes.load_recipe(str(campaign_ref["recipe"])))
+    tasks = [t for t in camp.tasks if t.controller == "naive" and t.r_phi_scaled == 0.1]
+    assert len(tasks) == 3
+    bad = tasks[1]
+    sc = camp.scenario(bad.instance)
+
+    def broken(t, pos):
+        if t == 10:
+            raise ValueError("sensor fault at step 10")
+        return sc.measure(t, pos)
+
+    camp._scenarios[bad.instance] = Scenario(**{**sc.__dict__, "measure": broken})
+    out = tmp_path / "logs"
+    outcomes = single_threaded_blas(camp.run_tasks)(tasks, out, batch_size=3)
+    assert [o.status for o in outcomes] == ["complete", "failed", "complete"]
+    assert "sensor fault at step 10" in outcomes[1].error
+    _, one = single_threaded_blas(camp.record)(tasks[0], tmp_path / "one")  # as today
+    assert outcomes[0].normalised_rms == one.estimation_rms / camp.scenario_set().identification_rms
+    log = open_log(out / bad.filename)
+    assert log.status == "failed" and log.steps_recorded == 10 and "sensor fault" in log.error
+    ref = campaign_ref["reference"]
+    for t in (tasks[0], tasks[2]):
+        assert (out / t.filename).read_bytes() == (ref / t.filename).read_bytes()
+    assert not list(out.rglob("*.partial"))
