@@ -4,20 +4,26 @@
 
 * ``missions_per_s_unrecorded`` / ``missions_per_s_recorded``: 176-step, 8-vehicle chained-mass
   missions of the study's mix (the seven §6.1 controllers, each under its paper channel, at
-  Rφ/mean(|G|)² = 0.82), batched, beside ``baseline_*``: the same missions one at a time
-  (:func:`recorders.mission.run_mission`, :class:`recorders.recorder.MissionRecorder`). Rates are
-  per CPU second of this process (``time.process_time``: one core), so other processes on a
-  shared machine distort them less than wall time would; per controller too;
+  Rφ/mean(|G|)² = 0.82), batched as a sweep flies them (each mission its own covariance: the
+  logs are the one-at-a-time logs byte for byte), beside ``baseline_*``: the same missions one
+  at a time (:func:`recorders.mission.run_mission`, :class:`recorders.recorder.MissionRecorder`).
+  ``*_shared`` are the batched rates with lossless missions sharing one covariance recursion
+  (same logs to round-off, not byte for byte). Rates are per CPU second of this process
+  (``time.process_time``: one core), so other processes on a shared machine distort them less
+  than wall time would; per controller too;
 * ``recording``: the recorded rate for each candidate — zstd level 3 (the default: the bytes of a
   single mission's log), lz4, no compression, and zstd with a chunk every 2 steps — and the
   per-mission recording floor on one mission's own messages: mcap's ``Writer.add_message``
   (mcap's own per-message cost, 64 KiB chunks, a flush per step, no compression), the project's
   writer on the same, foxglove-sdk's Rust writer (``foxglove.open_mcap``, pre-encoded JSON), and
   zstd level 3 / 1 and lz4 of the same step chunks' bytes;
-* ``study_s``: the whole §6.2 study (the three recipes, 10,000 missions) recorded through the
-  batched chunks on two workers and analyzed (wall clock, cached ensembles), with the peak RSS of
-  a worker; skipped with ``quick``. The baseline is the one-at-a-time engine's projected wall
-  time for the same missions (its measured CPU time per mission here × missions / 2 workers).
+* ``study_s``: the whole §6.2 study (the three recipes, 10,000 missions) recorded through
+  :meth:`recorders.campaign.Campaign.run_tasks` (the sweep's chunk function) on two workers and
+  analyzed (wall clock, cached ensembles), with the peak RSS of a worker; skipped with
+  ``quick``. The baseline is the one-at-a-time engine's projected wall time for the same
+  missions (its measured CPU time per mission here × missions / 2 workers);
+* ``peak_rss_MiB``: this process's peak resident memory (the batches of 64 above), beside
+  ``batch_MiB_budget``, the memory :func:`recorders.batch.mission_bytes` allots such a batch.
 
 Run ``python benchmarks/bench_batch.py [--quick] [--json]``.
 """
@@ -27,6 +33,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import resource
 import sys
 import tempfile
@@ -38,19 +45,21 @@ import numpy as np
 
 __all__ = ["run", "main"]
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 _MIX = ("non-reacting", "loners", "naive", "all-or-none", "mixed-loss", "lower-bound", "exact")
 _R_PHI_SCALED = 0.82
 
 
 def _setup() -> tuple[Any, dict[str, Any], dict[str, Any]]:
-    from recorders.bench_mission import build_bench_scenario
+    from bench_mission import bench_scenario  # benchmarks/ is on the path (script or runner)
     from recorders.channels import PAPER_ALPHA, PAPER_BETA
     from recorders.controllers import PAPER_PAIRING, design_controller
 
     from recorders.mission import Scenario
     from recorders.scenarios import ChainedMassField
 
-    sc, _ = build_bench_scenario()
+    sc = bench_scenario()
     # the study's measurement function (a ScenarioSet's): the same ramp Φ + G_j (q̃_j − p̃_j)
     sc = Scenario(**{**sc.__dict__, "measure": ChainedMassField(
         sc.level, sc.G, sc.p_bar, sc.g_n, sc.truth_p_tilde)})
@@ -66,6 +75,12 @@ def _setup() -> tuple[Any, dict[str, Any], dict[str, Any]]:
     return sc, designs, kws
 
 
+def _specs(sc: Any, kw: dict[str, Any], seeds: Any) -> list[Any]:
+    from recorders.mission import MissionSpec
+
+    return [MissionSpec.for_scenario(sc, seed=s, **kw) for s in seeds]
+
+
 def _cpu(fn: Any) -> float:
     c0 = time.process_time()
     fn()
@@ -74,47 +89,64 @@ def _cpu(fn: Any) -> float:
 
 def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: Path,
                     n_single: int, n_batch: int) -> dict[str, Any]:
-    from recorders.batch import MissionSpec, record_batch, run_batch
+    from recorders.batch import BatchMission, record_batch, run_batch
     from recorders.mission import mission_attachments, mission_config, run_mission
     from recorders.recorder import MissionRecorder, npz_bytes
     from recorders.threads import single_threaded_blas
 
     single = single_threaded_blas(run_mission)
     per: dict[str, dict[str, float]] = {}
-    tot = {"single": 0.0, "single_rec": 0.0, "batch": 0.0, "batch_rec": 0.0}
+    tot = {"single": 0.0, "single_rec": 0.0, "batch": 0.0, "batch_rec": 0.0,
+           "shared": 0.0, "shared_rec": 0.0}
     for name in _MIX:
         d, kw = designs[name], kws[name]
-        att = {"model.npz": npz_bytes("model.npz", mission_attachments(sc, d)["model.npz"])}
         seeds = list(range(n_single))
-        s_cpu = _cpu(lambda: [single(sc, d, seed=s, **kw) for s in seeds]) / n_single
+        sspecs = _specs(sc, kw, seeds)
+        att = {"model.npz": npz_bytes("model.npz",
+                                      mission_attachments(sc, d, sspecs[0])["model.npz"])}
+        s_cpu = _cpu(lambda: [single(sc, d, sp) for sp in sspecs]) / n_single
 
         def single_rec() -> None:
-            for s in seeds:
-                cfg = mission_config(sc, d, seed=s, **kw)
+            for s, sp in zip(seeds, sspecs):
+                cfg = mission_config(sc, d, sp)
                 with MissionRecorder(tmp / f"s-{name}-{s}.mcap", cfg, attachments=att) as rec:
-                    single(sc, d, seed=s, recorder=rec, **kw)
+                    single(sc, d, sp, rec)
 
         sr_cpu = _cpu(single_rec) / n_single
         bseeds = list(range(n_batch))
-        b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, seeds=bseeds, **kw)) / n_batch
-        specs = [MissionSpec(sc, s, tmp / f"b-{name}-{s}.mcap") for s in bseeds]
-        br_cpu = _cpu(lambda: record_batch(specs, d, attachments=att, **kw)) / n_batch
+        bspecs = _specs(sc, kw, bseeds)
+        fig = {}
+        for share in (False, True):
+            b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, bspecs,
+                                           share_covariance=share)) / n_batch
+            ms = [BatchMission(sc, sp, tmp / f"b-{name}-{share}-{s}.mcap")
+                  for s, sp in zip(bseeds, bspecs)]
+            br_cpu = _cpu(lambda: record_batch(ms, d, attachments=att,
+                                               share_covariance=share)) / n_batch
+            fig[share] = (b_cpu, br_cpu)
+        (b_cpu, br_cpu), (h_cpu, hr_cpu) = fig[False], fig[True]
         per[name] = {
             "channel": kw["channel"],
             "batch_ms_unrecorded": round(b_cpu * 1e3, 3),
+            "shared_ms_unrecorded": round(h_cpu * 1e3, 3),
             "baseline_ms_unrecorded": round(s_cpu * 1e3, 3),
             "batch_ms_recorded": round(br_cpu * 1e3, 3),
+            "shared_ms_recorded": round(hr_cpu * 1e3, 3),
             "baseline_ms_recorded": round(sr_cpu * 1e3, 3),
         }
         tot["single"] += s_cpu
         tot["single_rec"] += sr_cpu
         tot["batch"] += b_cpu
         tot["batch_rec"] += br_cpu
+        tot["shared"] += h_cpu
+        tot["shared_rec"] += hr_cpu
     k = len(_MIX)
     return {
         "missions_per_s_unrecorded": round(k / tot["batch"], 1),
+        "missions_per_s_unrecorded_shared": round(k / tot["shared"], 1),
         "baseline_missions_per_s_unrecorded": round(k / tot["single"], 1),
         "missions_per_s_recorded": round(k / tot["batch_rec"], 1),
+        "missions_per_s_recorded_shared": round(k / tot["shared_rec"], 1),
         "baseline_missions_per_s_recorded": round(k / tot["single_rec"], 1),
         "speedup_unrecorded": round(tot["single"] / tot["batch"], 2),
         "speedup_recorded": round(tot["single_rec"] / tot["batch_rec"], 2),
@@ -142,17 +174,18 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     from mcap.writer import CompressionType, Writer as McapWriter
 
     from pursuit_replay import schema
-    from recorders.batch import MissionSpec, record_batch, run_batch
+    from recorders.batch import BatchMission, record_batch, run_batch
     from recorders.batch_recorder import _StepWriter
     from recorders.mission import mission_attachments
     from recorders.recorder import npz_bytes
 
     name = "lower-bound"
     d, kw = designs[name], kws[name]
-    att = {"model.npz": npz_bytes("model.npz", mission_attachments(sc, d)["model.npz"])}
     seeds = list(range(n_batch))
+    specs = _specs(sc, kw, seeds)
+    att = {"model.npz": npz_bytes("model.npz", mission_attachments(sc, d, specs[0])["model.npz"])}
     out: dict[str, Any] = {"controller": name, "missions": n_batch}
-    unrec = min(_cpu(lambda: run_batch([sc] * n_batch, d, seeds=seeds, **kw))
+    unrec = min(_cpu(lambda: run_batch([sc] * n_batch, d, specs, share_covariance=False))
                 for _ in range(repeat)) / n_batch
     out["unrecorded_ms"] = round(unrec * 1e3, 3)
     candidates = {"zstd3": ("zstd", 1), "lz4": ("lz4", 1), "none": ("none", 1),
@@ -160,9 +193,11 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     for label, (comp, every) in candidates.items():
         best = np.inf
         for r in range(repeat):
-            specs = [MissionSpec(sc, s, tmp / f"{label}-{r}-{s}.mcap") for s in seeds]
+            ms = [BatchMission(sc, sp, tmp / f"{label}-{r}-{s}.mcap")
+                  for s, sp in zip(seeds, specs)]
             best = min(best, _cpu(lambda: record_batch(
-                specs, d, attachments=att, compression=comp, flush_every=every, **kw)))
+                ms, d, attachments=att, compression=comp, flush_every=every,
+                share_covariance=False)))
         ms = best / n_batch * 1e3
         out[label] = {"recorded_ms": round(ms, 3), "recording_ms": round(ms - unrec * 1e3, 3),
                       "missions_per_s_recorded": round(1e3 / ms, 1),
@@ -240,13 +275,13 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
 
 
 def _chunk_with_rss(state: Any, tasks: Any, out_dir: Path) -> list[Any]:
-    """:func:`recorders.batch.sweep_chunk`, and the worker's peak RSS in each outcome's
-    ``worker`` text (``pid:N maxrss_kib:M``)."""
+    """The sweep's chunk function (:meth:`recorders.campaign.Campaign.run_tasks`), and the
+    worker's peak RSS in each outcome's ``worker`` text (``pid:N maxrss_kib:M``)."""
     import dataclasses
 
-    from recorders.batch import sweep_chunk
+    from recorders.sweep import _sweep_chunk
 
-    outcomes = sweep_chunk(state, tasks, out_dir)
+    outcomes = _sweep_chunk(state, tasks, out_dir)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return [dataclasses.replace(o, worker=f"{o.worker} maxrss_kib:{rss}") for o in outcomes]
 
@@ -311,7 +346,14 @@ def run(*, quick: bool = False) -> dict[str, Any]:
         fig["recording"] = _recording_figures(sc, designs, kws, tmp / "rec",
                                               n_batch=32 if quick else 64,
                                               repeat=1 if quick else 3)
+        from recorders.batch import mission_bytes
+
         e = fig["engine"]
+        fig["peak_rss_MiB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        fig["batch_MiB_budget"] = round(64 * mission_bytes(
+            sc.n_steps, sc.n_sites, designs["exact"].system.n_states, own_covariance=True)
+            / 2**20, 1)
+        fig["load_average"] = [round(x, 2) for x in os.getloadavg()]
         for k in ("missions_per_s_recorded", "baseline_missions_per_s_recorded",
                   "missions_per_s_unrecorded", "baseline_missions_per_s_unrecorded"):
             fig[k] = e[k]
