@@ -4,11 +4,12 @@
 
 * ``missions_per_s_unrecorded`` / ``missions_per_s_recorded``: 176-step, 8-vehicle chained-mass
   missions of the study's mix (the seven §6.1 controllers, each under its paper channel, at
-  Rφ/mean(|G|)² = 0.82), batched as a sweep flies them (each mission its own covariance: the
-  logs are the one-at-a-time logs byte for byte), beside ``baseline_*``: the same missions one
-  at a time (:func:`recorders.mission.run_mission`, :class:`recorders.recorder.MissionRecorder`).
-  ``*_shared`` are the batched rates with lossless missions sharing one covariance recursion
-  (same logs to round-off, not byte for byte). Rates are per CPU second of this process
+  Rφ/mean(|G|)² = 0.82), batched as a sweep flies them (lossless missions share one covariance
+  recursion, each makes its own solve: the logs are the one-at-a-time logs byte for byte),
+  beside ``baseline_*``: the same missions one at a time (:func:`recorders.mission.run_mission`,
+  :class:`recorders.recorder.MissionRecorder`). ``*_own`` are the batched rates with every
+  mission on its own covariance (the same bytes), ``*_regroup`` with the shared gain product
+  (``share_covariance="regroup"``: logs equal to round-off, not byte for byte). Rates are per CPU second of this process
   (``time.process_time``: one core), so other processes on a shared machine distort them less
   than wall time would; per controller too;
 * ``recording``: the recorded rate for each candidate — zstd level 3 (the default: the bytes of a
@@ -96,8 +97,10 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
 
     single = single_threaded_blas(run_mission)
     per: dict[str, dict[str, float]] = {}
-    tot = {"single": 0.0, "single_rec": 0.0, "batch": 0.0, "batch_rec": 0.0,
-           "shared": 0.0, "shared_rec": 0.0}
+    modes = {"batch": True, "own": False, "regroup": "regroup"}
+    tot = {"single": 0.0, "single_rec": 0.0}
+    for k in modes:
+        tot[k] = tot[k + "_rec"] = 0.0
     for name in _MIX:
         d, kw = designs[name], kws[name]
         seeds = list(range(n_single))
@@ -115,38 +118,32 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
         sr_cpu = _cpu(single_rec) / n_single
         bseeds = list(range(n_batch))
         bspecs = _specs(sc, kw, bseeds)
-        fig = {}
-        for share in (False, True):
+        row = {"channel": kw["channel"]}
+        for mode, share in modes.items():
             b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, bspecs,
                                            share_covariance=share)) / n_batch
-            ms = [BatchMission(sc, sp, tmp / f"b-{name}-{share}-{s}.mcap")
+            ms = [BatchMission(sc, sp, tmp / f"b-{name}-{mode}-{s}.mcap")
                   for s, sp in zip(bseeds, bspecs)]
             br_cpu = _cpu(lambda: record_batch(ms, d, attachments=att,
                                                share_covariance=share)) / n_batch
-            fig[share] = (b_cpu, br_cpu)
-        (b_cpu, br_cpu), (h_cpu, hr_cpu) = fig[False], fig[True]
-        per[name] = {
-            "channel": kw["channel"],
-            "batch_ms_unrecorded": round(b_cpu * 1e3, 3),
-            "shared_ms_unrecorded": round(h_cpu * 1e3, 3),
-            "baseline_ms_unrecorded": round(s_cpu * 1e3, 3),
-            "batch_ms_recorded": round(br_cpu * 1e3, 3),
-            "shared_ms_recorded": round(hr_cpu * 1e3, 3),
-            "baseline_ms_recorded": round(sr_cpu * 1e3, 3),
-        }
+            row[f"{mode}_ms_unrecorded"] = round(b_cpu * 1e3, 3)
+            row[f"{mode}_ms_recorded"] = round(br_cpu * 1e3, 3)
+            tot[mode] += b_cpu
+            tot[mode + "_rec"] += br_cpu
+        row["baseline_ms_unrecorded"] = round(s_cpu * 1e3, 3)
+        row["baseline_ms_recorded"] = round(sr_cpu * 1e3, 3)
+        per[name] = row
         tot["single"] += s_cpu
         tot["single_rec"] += sr_cpu
-        tot["batch"] += b_cpu
-        tot["batch_rec"] += br_cpu
-        tot["shared"] += h_cpu
-        tot["shared_rec"] += hr_cpu
     k = len(_MIX)
     return {
         "missions_per_s_unrecorded": round(k / tot["batch"], 1),
-        "missions_per_s_unrecorded_shared": round(k / tot["shared"], 1),
+        "missions_per_s_unrecorded_own": round(k / tot["own"], 1),
+        "missions_per_s_unrecorded_regroup": round(k / tot["regroup"], 1),
         "baseline_missions_per_s_unrecorded": round(k / tot["single"], 1),
         "missions_per_s_recorded": round(k / tot["batch_rec"], 1),
-        "missions_per_s_recorded_shared": round(k / tot["shared_rec"], 1),
+        "missions_per_s_recorded_own": round(k / tot["own_rec"], 1),
+        "missions_per_s_recorded_regroup": round(k / tot["regroup_rec"], 1),
         "baseline_missions_per_s_recorded": round(k / tot["single_rec"], 1),
         "speedup_unrecorded": round(tot["single"] / tot["batch"], 2),
         "speedup_recorded": round(tot["single_rec"] / tot["batch_rec"], 2),
@@ -185,7 +182,7 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     specs = _specs(sc, kw, seeds)
     att = {"model.npz": npz_bytes("model.npz", mission_attachments(sc, d, specs[0])["model.npz"])}
     out: dict[str, Any] = {"controller": name, "missions": n_batch}
-    unrec = min(_cpu(lambda: run_batch([sc] * n_batch, d, specs, share_covariance=False))
+    unrec = min(_cpu(lambda: run_batch([sc] * n_batch, d, specs))
                 for _ in range(repeat)) / n_batch
     out["unrecorded_ms"] = round(unrec * 1e3, 3)
     candidates = {"zstd3": ("zstd", 1), "lz4": ("lz4", 1), "none": ("none", 1),
@@ -196,8 +193,7 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
             ms = [BatchMission(sc, sp, tmp / f"{label}-{r}-{s}.mcap")
                   for s, sp in zip(seeds, specs)]
             best = min(best, _cpu(lambda: record_batch(
-                ms, d, attachments=att, compression=comp, flush_every=every,
-                share_covariance=False)))
+                ms, d, attachments=att, compression=comp, flush_every=every)))
         ms = best / n_batch * 1e3
         out[label] = {"recorded_ms": round(ms, 3), "recording_ms": round(ms - unrec * 1e3, 3),
                       "missions_per_s_recorded": round(1e3 / ms, 1),

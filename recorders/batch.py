@@ -25,11 +25,14 @@ One shortcut keeps lossless missions cheap: while a mission has lost no measurem
 filter assumes the sent command is applied (NC, PC, and any step of a lossy channel before the
 first loss), its covariance recursion does not depend on its data, so it is the same matrix
 ``P(t)`` for every such mission of the batch. That recursion is computed once per step, by the
-single mission's own operations, and each mission only applies the resulting gains to its state,
-``x̂⁰ = A_C x̂⁻ + (M Σ⁻¹) ε``. This regroups one product (``M (Σ⁻¹ ε)`` in the single mission),
-so those missions agree with :func:`~recorders.mission.run_mission` to floating-point round-off
-(relative ~1e-13), still independently of the batch: a mission leaves the shared covariance at
-its first loss, by its own history only.
+single mission's own operations; each mission still makes the single filter's one solve
+``Σ⁻¹ [ε, (M; Y)ᵀ]`` (one ``dposv``, whose ``(M; Y)`` columns are the same for every mission:
+same matrices, same right-hand-side position) and its own ``x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε)``, so
+these missions too give :func:`~recorders.mission.run_mission`'s numbers bit for bit, whatever
+the batch. ``share_covariance="regroup"`` goes one step further and applies the shared gain,
+``(M Σ⁻¹) ε``: one solve per step for the batch, and results equal to round-off only
+(relative ~1e-13), still independent of the batch. A mission leaves the shared covariance at its
+first loss, by its own history only.
 
 Batch size and memory. A batch holds, per mission, its pre-drawn streams and outputs (about
 ``14 · T · N`` floats: 160 kB for the chained mass) and, for missions off the shared covariance,
@@ -48,7 +51,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy.linalg import lapack
@@ -244,7 +247,8 @@ class _BatchFilter:
     :class:`~recorders.controllers.ControllerRuntime` for B missions (see the module docstring)."""
 
     def __init__(
-        self, design: ControllerDesign, G: np.ndarray, n_missions: int, *, share: bool = True
+        self, design: ControllerDesign, G: np.ndarray, n_missions: int, *, share: bool = True,
+        regroup: bool = False,
     ) -> None:
         sysm = design.system
         self.design = design
@@ -291,6 +295,7 @@ class _BatchFilter:
         self.x = np.zeros((n_missions, n))
         # covariance: shared by the missions in `shared` (lossless so far, applied control)
         self.can_share = share and self.control == "applied"
+        self.regroup = bool(regroup)
         self.shared = np.full(n_missions, self.can_share)
         self.P_shared = P0.copy()
         self.P = np.empty((n_missions, n, n))
@@ -354,12 +359,23 @@ class _BatchFilter:
             ACP = AC @ P
             MY = ACP @ H.T
             MY += Sz
-            solT = self._solve(sigma, np.zeros(m), MY.T, t)
-            gain = solT[1:]  # (M; Y) Σ⁻¹
             idx = np.flatnonzero(sh)
             xs = x[idx]
             pred = np.matmul(AC, xs[:, :, None])[:, :, 0]
-            pred += np.matmul(gain, innov[idx][:, :, None])[:, :, 0]
+            if self.regroup:
+                solT = self._solve(sigma, np.zeros(m), MY.T, t)
+                gain = solT[1:]  # (M; Y) Σ⁻¹
+                pred += np.matmul(gain, innov[idx][:, :, None])[:, :, 0]
+            else:
+                # each mission's own solve Σ⁻¹ [ε, (M; Y)ᵀ] (the single filter's one dposv):
+                # its (M; Y) columns are the same for every mission (same Σ, same right-hand
+                # side, same position), and x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε) is its own product
+                MYT = MY.T
+                s0 = np.empty((idx.size, m))
+                for k, i in enumerate(idx.tolist()):
+                    solT = self._solve(sigma, innov[i], MYT, t)
+                    s0[k] = solT[0]
+                pred += np.matmul(MY, s0[:, :, None])[:, :, 0]
             x0[idx] = pred[:, :n]
             p_hat[idx] = pred[:, n:]
             K = solT[1 : 1 + n]
@@ -528,7 +544,7 @@ def _fly_batch(
     configs: Sequence[dict[str, Any]],
     sink: Any,
     record_field: bool,
-    share_covariance: bool = True,
+    share_covariance: bool | Literal["regroup"] = True,
 ) -> list[MissionResult]:
     nb = len(scenarios)
     sc0 = scenarios[0]
@@ -565,7 +581,8 @@ def _fly_batch(
     truth = np.stack([s.truth_p_tilde for s in scenarios], axis=1)  # (T, B, N)
     level = np.array([s.level for s in scenarios])[:, None]  # (B, 1)
     measure = _Measure([s.measure for s in scenarios])
-    filt = _BatchFilter(design, sc0.G, nb, share=share_covariance)
+    filt = _BatchFilter(design, sc0.G, nb, share=bool(share_covariance),
+                        regroup=share_covariance == "regroup")
 
     q_tilde = np.empty((t_steps, nb, n))
     vehicle_xy = np.empty((t_steps, nb, n, 2))
@@ -668,7 +685,7 @@ def run_batch(
     specs: Sequence[MissionSpec],
     *,
     batch_size: int | None = None,
-    share_covariance: bool = True,
+    share_covariance: bool | Literal["regroup"] = True,
 ) -> list[MissionResult]:
     """Fly missions of one design, batched; the same results as one
     :func:`~recorders.mission.run_mission` per mission (see the module docstring).
@@ -685,9 +702,11 @@ def run_batch(
     batch_size : int, optional
         Missions advanced together (default: :func:`batch_size_for`). The results do not
         depend on it.
-    share_covariance : bool
-        Let lossless missions share one covariance recursion (see the module docstring);
-        ``False`` runs every mission on its own, bit for bit as ``run_mission``.
+    share_covariance : bool or "regroup"
+        ``True``: lossless missions share one covariance recursion, bit for bit as
+        ``run_mission`` (see the module docstring); ``False``: every mission has its own
+        (the same numbers, slower); ``"regroup"``: the shared gain product too (fastest,
+        round-off equal only).
 
     Returns
     -------
@@ -723,7 +742,7 @@ def record_batch(
     batch_size: int | None = None,
     compression: str = "zstd",
     flush_every: int = 1,
-    share_covariance: bool = True,
+    share_covariance: bool | Literal["regroup"] = True,
     keep_results: bool = False,
     error_text: Callable[[BaseException], str] | None = None,
 ) -> list[BatchOutcome]:
@@ -751,10 +770,12 @@ def record_batch(
         Missions per batch (default :func:`batch_size_for`); the logs do not depend on it.
     compression, flush_every
         See :class:`recorders.batch_recorder.BatchRecorder`.
-    share_covariance : bool
-        Let lossless missions share one covariance recursion (see the module docstring);
-        ``False`` runs every mission on its own, bit for bit as ``run_mission`` (the logs of
-        :func:`recorders.campaign.record_mission`, byte for byte).
+    share_covariance : bool or "regroup"
+        ``True``: lossless missions share one covariance recursion, bit for bit as
+        ``run_mission`` (see the module docstring); ``False``: every mission has its own
+        (the same numbers, slower); ``"regroup"``: the shared gain product too (fastest,
+        round-off equal only). With ``True`` or ``False`` the logs are those of
+        :func:`recorders.campaign.record_mission`, byte for byte.
     keep_results : bool
         Return each mission's :class:`~recorders.mission.MissionResult` in its outcome.
     error_text : callable, optional

@@ -515,9 +515,9 @@ class Campaign:
         The tasks are grouped by design (controller and noise level) and each group is flown
         by the batched engine (:func:`recorders.batch.record_batch`: ``batch_size`` missions
         advance together; ``None`` picks it from a memory budget,
-        :func:`recorders.batch.batch_size_for`). Each mission keeps its own covariance
-        recursion, so every log is byte for byte the one :meth:`record` writes, whatever the
-        batch size. Each log is written to its temporary name and renamed into place, as
+        :func:`recorders.batch.batch_size_for`); lossless missions share one covariance
+        recursion and still make their own solves, so every log is byte for byte the one
+        :meth:`record` writes, whatever the batch size. Each log is written to its temporary name and renamed into place, as
         :func:`record_mission` does. A batch that raises is flown again mission by mission, so
         a mission that raises is reported ``failed`` (its log says why) and never stops the
         others; a failure of the environment (disk full, a file-size limit) stops the chunk,
@@ -579,7 +579,7 @@ class Campaign:
             results = record_batch(
                 missions, design, attachments={schema.MODEL_ATTACHMENT: blob},
                 record_field=self.recipe.record_field, batch_size=batch_size,
-                share_covariance=False, keep_results=True, error_text=_failure_text,
+                keep_results=True, error_text=_failure_text,
             ) if missions else []
         except BaseException as exc:
             for *_, tmp in ready:

@@ -97,19 +97,22 @@ def test_batch_equals_run_mission_for_every_controller_and_channel(sc, name, cha
     own = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
                     share_covariance=False)
     shared = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3)
-    for a, b, c in zip(single, own, shared):
+    regroup = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
+                        share_covariance="regroup")
+    for a, b, c, r in zip(single, own, shared, regroup):
         assert b.config == a.config
         for f in ("p_tilde", "sensor_delivered", "command_delivered"):
             np.testing.assert_array_equal(getattr(b, f), getattr(a, f))
             np.testing.assert_array_equal(getattr(c, f), getattr(a, f))
-        for f in FIELDS:  # own covariance: the single mission's numbers, bit for bit
+        for f in FIELDS:  # own or shared covariance: the single mission's numbers, bit for bit
             np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+            np.testing.assert_array_equal(getattr(c, f), getattr(a, f), err_msg=f)
             if name in OWN or (channel == "IL" and not a.sensor_delivered[0].all()):
-                np.testing.assert_array_equal(getattr(c, f), getattr(a, f), err_msg=f)
-            else:
-                np.testing.assert_allclose(getattr(c, f), getattr(a, f), rtol=RTOL, atol=ATOL,
+                np.testing.assert_array_equal(getattr(r, f), getattr(a, f), err_msg=f)
+            else:  # the regrouped gain product: round-off
+                np.testing.assert_allclose(getattr(r, f), getattr(a, f), rtol=RTOL, atol=ATOL,
                                            err_msg=f)
-        assert c.estimation_rms == pytest.approx(a.estimation_rms, rel=RTOL)
+        assert r.estimation_rms == pytest.approx(a.estimation_rms, rel=RTOL)
 
 
 @pytest.mark.parametrize("name, channel", [("lower-bound", "PC"), ("naive", "GE"),
@@ -148,7 +151,7 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
     for s in seeds:
         _single_log(tmp_path / f"single-{s}.mcap", sc, d, _spec(sc, channel, s), att)
     for bs in (1, 3, 8):
-        for share in (True, False):
+        for share in (True, False, "regroup"):
             ms = [BatchMission(sc, _spec(sc, channel, s), tmp_path / f"b{bs}-{share}-{s}.mcap")
                   for s in seeds]
             out = record_batch(ms, d, attachments=att, batch_size=bs, record_field=True,
@@ -156,15 +159,16 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
             assert [o.status for o in out] == ["complete"] * 3
     for s in seeds:
         single = (tmp_path / f"single-{s}.mcap").read_bytes()
-        shared = (tmp_path / f"b1-True-{s}.mcap").read_bytes()
-        for bs in (3, 8):  # byte-identical whatever the batch size
-            assert (tmp_path / f"b{bs}-True-{s}.mcap").read_bytes() == shared
+        regrouped = (tmp_path / f"b1-regroup-{s}.mcap").read_bytes()
+        for bs in (1, 3, 8):  # byte-identical whatever the batch size
+            assert (tmp_path / f"b{bs}-True-{s}.mcap").read_bytes() == single
             assert (tmp_path / f"b{bs}-False-{s}.mcap").read_bytes() == single
-        assert (tmp_path / f"b1-False-{s}.mcap").read_bytes() == single
+            assert (tmp_path / f"b{bs}-regroup-{s}.mcap").read_bytes() == regrouped
         if name in ("naive", "mixed-loss"):  # lossy from step 0: never shared
-            assert shared == single
-        # content: configuration, attachment, status equal; messages equal to round-off
-        a, b = open_log(tmp_path / f"single-{s}.mcap"), open_log(tmp_path / f"b3-True-{s}.mcap")
+            assert regrouped == single
+        # the regrouped gain: configuration, attachment, status equal; messages to round-off
+        a = open_log(tmp_path / f"single-{s}.mcap")
+        b = open_log(tmp_path / f"b3-regroup-{s}.mcap")
         assert b.config == a.config and b.status == a.status == "complete"
         assert b.steps_recorded == a.steps_recorded == T
         assert sorted(b.model) == sorted(a.model)
