@@ -58,7 +58,7 @@ from scipy.linalg import lapack
 
 from pursuit_replay.errors import DesignError, PursuitError
 
-from .channels import ChannelName, make_channel, probability_vector
+from .channels import make_channel, probability_vector
 from .controllers import ControllerDesign
 from .mission import MissionResult, MissionSpec, Scenario, mission_config
 from .scenarios import BilinearField, ChainedMassField
