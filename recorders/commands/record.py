@@ -1,15 +1,16 @@
 """``pursuit-replay record``: closed-loop missions of a recipe, one MCAP log each (§6.2.2).
 
 ``pursuit-replay record chained-mass|double-gyre|kuroshio-front|demo|RECIPE.toml [--out DIR]
-[--instances K] [--controllers a,b] [--r-phi x,y] [--seed S]`` validates the recipe and the
-overrides before anything runs, builds (or loads from the cache) the scenarios — ensemble,
-references, projection, identification (:mod:`recorders.scenarios`) — designs each controller
-once per noise level (:func:`recorders.controllers.design_controller`), and flies every mission
-(:func:`recorders.mission.run_mission`) on the held-out instances, recording each to
-``DIR/{dataset}/{controller}/rphi-{Rφ/mean(|G|)²}/instance-{k}.mcap`` through
-:class:`recorders.recorder.MissionRecorder` with the models and gains as ``model.npz``.
-Missions run one after another here (:class:`recorders.campaign.Campaign` does the work);
-``pursuit-replay sweep`` runs them in parallel.
+[--instances K] [--controllers a,b] [--r-phi x,y] [--seed S] [--batch N]`` validates the recipe
+and the overrides before anything runs, builds (or loads from the cache) the scenarios —
+ensemble, references, projection, identification (:mod:`recorders.scenarios`) — designs each
+controller once per noise level (:func:`recorders.controllers.design_controller`), and flies
+every mission on the held-out instances, the missions of one design together (the batched
+engine, :func:`recorders.batch.record_batch`, ``--batch N`` at a time), recording each to
+``DIR/{dataset}/{controller}/rphi-{Rφ/mean(|G|)²}/instance-{k}.mcap`` — the bytes
+:class:`recorders.recorder.MissionRecorder` writes, whatever N — with the models and gains as
+``model.npz``. Missions run one process here (:class:`recorders.campaign.Campaign` does the
+work); ``pursuit-replay sweep`` runs them in parallel.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated noise levels Rφ/mean(|G|)² (the paper's axis)")
     parser.add_argument("--seed", metavar="S", type=int, default=None,
                         help="missions' seed (replaces the recipe's)")
+    add_batch_argument(parser)
     parser.add_argument("--resume", action="store_true",
                         help="keep logs that are already complete; record the others")
     parser.add_argument("--no-cache", action="store_true",
@@ -62,6 +64,22 @@ def add_size_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-missions", metavar="N", type=int, default=DEFAULT_MAX_MISSIONS,
                         help="missions above which --yes is needed (default: "
                         f"{DEFAULT_MAX_MISSIONS})")
+
+
+def add_batch_argument(parser: argparse.ArgumentParser) -> None:
+    """``--batch N``: missions of one design flown together (the logs do not depend on it)."""
+    parser.add_argument("--batch", metavar="N", type=int, default=None, dest="batch",
+                        help="missions of one design flown together (default: adaptive, "
+                        "within a memory budget); the logs are the same whatever N")
+
+
+def check_batch(value: int | None) -> int | None:
+    """``--batch``'s value, or one clear error."""
+    from pursuit_replay.errors import RecipeError
+
+    if value is not None and value < 1:
+        raise RecipeError(f"--batch must be a positive integer, got {value}")
+    return value
 
 
 def load_with_overrides(
@@ -117,6 +135,26 @@ def _summary_lines(
     return lines
 
 
+#: missions per call of :meth:`Campaign.run_tasks` when ``--batch`` is not given (the progress
+#: bar moves once per call)
+_RECORD_CHUNK = 32
+
+
+def _chunks(todo: Sequence[MissionTask], batch: int | None) -> list[list[MissionTask]]:
+    """The tasks in runs of one design, cut into pieces of ``batch`` (default
+    :data:`_RECORD_CHUNK`), in order."""
+    size = batch or _RECORD_CHUNK
+    out: list[list[MissionTask]] = []
+    for task in todo:
+        last = out[-1] if out else None
+        if (last is not None and len(last) < size and last[0].controller == task.controller
+                and last[0].r_phi_scaled == task.r_phi_scaled):
+            last.append(task)
+        else:
+            out.append([task])
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
@@ -128,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from recorders.recipes import mission_count
 
+    batch = check_batch(args.batch)
     out = check_out_dir(args.out)
     check_mission_count(mission_count(recipe), max_missions=args.max_missions, yes=args.yes,
                         what=f"{recipe.origin}")
@@ -147,11 +186,14 @@ def run(args: argparse.Namespace) -> int:
         first_error: str | None = None
         if todo:
             campaign.scenario_set(instances=sorted({t.instance for t in todo}))
-            for task in tqdm(todo, desc=f"record {recipe.name}", unit="mission", file=sys.stderr):
-                (o,) = campaign.run_tasks([task], out)
-                rows.append((task, o.normalised_rms))
-                if o.error is not None and first_error is None:
-                    first_error = f"{task.filename}: {o.error}"
+            with tqdm(total=len(todo), desc=f"record {recipe.name}", unit="mission",
+                      file=sys.stderr) as bar:
+                for chunk in _chunks(todo, batch):
+                    for task, o in zip(chunk, campaign.run_tasks(chunk, out, batch_size=batch)):
+                        rows.append((task, o.normalised_rms))
+                        if o.error is not None and first_error is None:
+                            first_error = f"{task.filename}: {o.error}"
+                    bar.update(len(chunk))
     n_failed = sum(e is None for _, e in rows)
     print(f"logs in {out.resolve()}/{recipe.name}/ ({len(rows) - n_failed} recorded, "
           f"{n_failed} failed)")

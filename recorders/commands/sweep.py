@@ -55,8 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-analyze", action="store_true",
                         help="record only; do not analyze the folder at the end")
-    from recorders.commands.record import add_size_arguments
+    from recorders.commands.record import add_batch_argument, add_size_arguments
 
+    add_batch_argument(parser)
     add_size_arguments(parser)
 
 
@@ -101,6 +102,9 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.workers is not None and args.workers < 1:
         raise RecipeError(f"--workers must be a positive integer, got {args.workers}")
+    from recorders.commands.record import check_batch
+
+    batch = check_batch(args.batch)
     n_missions = 0
     for recipe in loaded:
         n_missions += _recipes.mission_count(_recipes.apply_overrides(
@@ -116,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
         result = run_sweep(
             recipe, out_dir=out, workers=args.workers, scheduler=args.scheduler,
             progress=progress, instances=args.instances, controllers=controllers, r_phi=r_phi,
-            seed=args.seed, analyze=False, max_missions=None,
+            seed=args.seed, analyze=False, max_missions=None, batch_size=batch,
         )
         print(result.summary(), file=sys.stderr)
         results.append(result)

@@ -1,0 +1,589 @@
+"""The batched mission engine and recorder (recorders.batch, recorders.batch_recorder).
+
+The reference is today's one-at-a-time engine, :func:`recorders.mission.run_mission`, and its
+:class:`~recorders.recorder.MissionRecorder` logs: a batched mission must give the same numbers
+(bit for bit when it keeps its own covariance, to round-off when lossless missions share one)
+and the same log bytes, whatever the batch size. Closed forms: the shared covariance of a
+lossless batch converges to the filter DARE solution (scipy, on the design's matrices), and the
+delivered fractions of a batch's channels match β_j, α_j within binomial bounds.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from pursuit_replay import schema
+from pursuit_replay.errors import PursuitError
+from pursuit_replay.replay import open_log
+from recorders.batch import (
+    BatchMission,
+    batch_size_for,
+    record_batch,
+    run_batch,
+)
+from recorders.batch import _Measure
+from recorders.controllers import design_controller
+from recorders.mission import (
+    MissionSpec,
+    Scenario,
+    mission_attachments,
+    mission_config,
+    run_mission,
+)
+from recorders.recorder import MissionRecorder, npz_bytes
+from recorders.scenarios import BilinearField
+from recorders.threads import single_threaded_blas
+
+from test_mission import ALPHA, BETA, N, R_PHI, T, _models, _scenario
+
+PAIRS = [
+    ("non-reacting", "NC"), ("loners", "NC"), ("naive", "IL"), ("all-or-none", "IL"),
+    ("mixed-loss", "IL"), ("lower-bound", "PC"), ("exact", "PC"),
+    ("naive", "GE"), ("naive", "TL"), ("lower-bound", "IL"), ("all-or-none", "GE"),
+]
+#: controllers whose filter never shares a covariance (Garone prior: P depends on u)
+OWN = {"all-or-none", "mixed-loss"}
+SEEDS = [3, 17, 5, 99, 41]
+FIELDS = ("p_tilde_hat", "p_tilde_std", "q_tilde", "vehicle_xy", "z_phi", "z_q",
+          "u_commanded", "u_applied")
+#: round-off bound for missions sharing a covariance: one product is regrouped per step
+#: (M (Σ⁻¹ ε) vs (M Σ⁻¹) ε), a few ulp, carried by a stable closed loop over T = 60 steps;
+#: 1e-10 is 10⁵ ulp of these O(1) values and far below any modelling difference.
+RTOL = ATOL = 1e-10
+
+
+@pytest.fixture(scope="module")
+def sc():
+    coupled, _, _ = _models()
+    base = _scenario()
+    qw = coupled.K @ coupled.Re @ coupled.K.T
+    return Scenario(**{**base.__dict__, "exact": (coupled.A, coupled.C, 0.5 * (qw + qw.T))})
+
+
+def _design(sc, name):
+    return design_controller(name, model=sc.model, local_model=sc.local_model, exact=sc.exact,
+                             G=sc.G, r_phi=R_PHI, alpha=ALPHA, beta=BETA)
+
+
+#: mean burst length of the Gilbert–Elliott channel in these tests (steps)
+BURST = 3.0
+
+
+def _spec(sc, channel, seed, **extra):
+    return MissionSpec.for_scenario(sc, channel=channel, alpha=ALPHA, beta=BETA, r_phi=R_PHI,
+                                    seed=seed, burst_length=BURST if channel == "GE" else None,
+                                    **extra)
+
+
+def _specs(sc, channel, seeds, **extra):
+    return [_spec(sc, channel, s, **extra) for s in seeds]
+
+
+_single = single_threaded_blas(run_mission)  # as sweep workers run it (one BLAS thread)
+
+
+@pytest.mark.parametrize("name, channel", PAIRS)
+def test_batch_equals_run_mission_for_every_controller_and_channel(sc, name, channel):
+    d = _design(sc, name)
+    single = [_single(sc, d, _spec(sc, channel, s)) for s in SEEDS]
+    own = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
+                    share_covariance=False)
+    shared = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3)
+    regroup = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
+                        share_covariance="regroup")
+    for a, b, c, r in zip(single, own, shared, regroup):
+        assert b.config == a.config
+        for f in ("p_tilde", "sensor_delivered", "command_delivered"):
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f))
+            np.testing.assert_array_equal(getattr(c, f), getattr(a, f))
+        for f in FIELDS:  # own or shared covariance: the single mission's numbers, bit for bit
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+            np.testing.assert_array_equal(getattr(c, f), getattr(a, f), err_msg=f)
+            if name in OWN or (channel == "IL" and not a.sensor_delivered[0].all()):
+                np.testing.assert_array_equal(getattr(r, f), getattr(a, f), err_msg=f)
+            else:  # the regrouped gain product: round-off
+                np.testing.assert_allclose(getattr(r, f), getattr(a, f), rtol=RTOL, atol=ATOL,
+                                           err_msg=f)
+        assert r.estimation_rms == pytest.approx(a.estimation_rms, rel=RTOL)
+
+
+@pytest.mark.parametrize("name, channel", [("lower-bound", "PC"), ("naive", "GE"),
+                                           ("mixed-loss", "IL")])
+def test_results_do_not_depend_on_batch_size(sc, name, channel):
+    d = _design(sc, name)
+    seeds = list(range(8))
+    runs = [run_batch([sc] * 8, d, _specs(sc, channel, seeds), batch_size=bs)
+            for bs in (1, 3, 8)]
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            for f in FIELDS:
+                np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+
+
+def _single_log(path, sc, d, spec, att, extra_config=None):
+    cfg = mission_config(sc, d, spec)
+    cfg.update(extra_config or {})
+    with MissionRecorder(path, cfg, attachments=att, field_topic=True) as rec:
+        _single(sc, d, spec, rec, record_field=True)
+
+
+def _att(sc, d, spec):
+    arrays = mission_attachments(sc, d, spec)[schema.MODEL_ATTACHMENT]
+    return {schema.MODEL_ATTACHMENT: npz_bytes(schema.MODEL_ATTACHMENT, arrays)}
+
+
+@pytest.mark.parametrize("name, channel", [("naive", "IL"), ("mixed-loss", "IL"),
+                                           ("lower-bound", "PC"), ("loners", "NC")])
+def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
+    sc, tmp_path, name, channel
+):
+    d = _design(sc, name)
+    seeds = [3, 17, 5]
+    att = _att(sc, d, _spec(sc, channel, seeds[0]))
+    for s in seeds:
+        _single_log(tmp_path / f"single-{s}.mcap", sc, d, _spec(sc, channel, s), att)
+    for bs in (1, 3, 8):
+        for share in (True, False, "regroup"):
+            ms = [BatchMission(sc, _spec(sc, channel, s), tmp_path / f"b{bs}-{share}-{s}.mcap")
+                  for s in seeds]
+            out = record_batch(ms, d, attachments=att, batch_size=bs, record_field=True,
+                               share_covariance=share)
+            assert [o.status for o in out] == ["complete"] * 3
+    for s in seeds:
+        single = (tmp_path / f"single-{s}.mcap").read_bytes()
+        regrouped = (tmp_path / f"b1-regroup-{s}.mcap").read_bytes()
+        for bs in (1, 3, 8):  # byte-identical whatever the batch size
+            assert (tmp_path / f"b{bs}-True-{s}.mcap").read_bytes() == single
+            assert (tmp_path / f"b{bs}-False-{s}.mcap").read_bytes() == single
+            assert (tmp_path / f"b{bs}-regroup-{s}.mcap").read_bytes() == regrouped
+        if name in ("naive", "mixed-loss"):  # lossy from step 0: never shared
+            assert regrouped == single
+        # the regrouped gain: configuration, attachment, status equal; messages to round-off
+        a = open_log(tmp_path / f"single-{s}.mcap")
+        b = open_log(tmp_path / f"b3-regroup-{s}.mcap")
+        assert b.config == a.config and b.status == a.status == "complete"
+        assert b.steps_recorded == a.steps_recorded == T
+        assert sorted(b.model) == sorted(a.model)
+        for k in a.model:
+            np.testing.assert_array_equal(b.model[k], a.model[k])
+        for topic in schema.REQUIRED_TOPICS + schema.OPTIONAL_TOPICS:
+            for f in schema.TOPICS[topic].field_names:
+                x, y = a[topic][f].values, b[topic][f].values
+                if x.dtype == bool:
+                    np.testing.assert_array_equal(y, x)
+                else:
+                    np.testing.assert_allclose(y, x, rtol=RTOL, atol=ATOL)
+
+
+def test_shared_covariance_converges_to_the_filter_dare(sc):
+    """Lossless missions share P(t); its p̃ variance tends to the DARE's (scipy, independent)."""
+    d = _design(sc, "lower-bound")
+    res = run_batch([sc] * 3, d, _specs(sc, "PC", [1, 2, 3]))
+    sysm = d.system
+    # the runtime uses G[t]; this scenario's G is constant, so the DARE at that G is the limit
+    s2 = sysm.with_gradient(sc.G[0])
+    P = solve_discrete_are(s2.A.T, s2.H.T, s2.Q, s2.R, s=s2.S)
+    Sig = s2.H @ P @ s2.H.T + s2.R
+    Y = s2.Cy @ P @ s2.H.T + s2.Sv
+    var = np.diag(s2.Cy @ P @ s2.Cy.T + s2.Rv - Y @ np.linalg.solve(Sig, Y.T))
+    for r in res:  # the filter starts at the stationary prior; after T = 60 steps, converged
+        np.testing.assert_allclose(r.p_tilde_std[-1], np.sqrt(var), rtol=1e-8)
+        np.testing.assert_array_equal(r.p_tilde_std, res[0].p_tilde_std)  # one shared P(t)
+
+
+def test_delivered_fractions_match_alpha_and_beta(sc):
+    d = _design(sc, "naive")
+    n_miss = 40
+    res = run_batch([sc] * n_miss, d, _specs(sc, "IL", range(n_miss)))
+    trials = n_miss * T
+    for key, p in (("sensor_delivered", BETA), ("command_delivered", ALPHA)):
+        rate = np.mean([getattr(r, key) for r in res], axis=(0, 1))
+        sd = np.sqrt(np.asarray(p) * (1 - np.asarray(p)) / trials)
+        assert np.all(np.abs(rate - p) < 4.5 * sd), (key, rate, p)
+
+
+def test_bilinear_measurement_batched_equals_the_field(sc):
+    rng = np.random.default_rng(5)
+    x, y = np.linspace(-1, 4, 9), np.linspace(-3, 3, 7)
+    fields = [BilinearField(x, y, rng.normal(size=(T, 7, 9))) for _ in range(4)]
+    singles = [BilinearField(f.x, f.y, f.phi) for f in fields]
+    m = _Measure(fields)
+    assert m.kind == "bilinear"
+    for t in (0, 7, T - 1):
+        pos = rng.uniform(-2, 5, size=(4, N, 2))  # some off the grid: clamped
+        got = m(t, pos)
+        for b in range(4):
+            np.testing.assert_array_equal(got[b], singles[b](t, pos[b]))
+    m.finish()
+    assert [f.n_clamped for f in fields] == [f.n_clamped for f in singles]
+    assert sum(f.n_clamped for f in fields) > 0
+
+
+def test_a_failing_mission_fails_alone(sc, tmp_path):
+    d = _design(sc, "naive")
+
+    def broken(t, pos):
+        if t == 10:
+            raise ValueError("sensor fault at step 10")
+        return sc.measure(t, pos)
+
+    bad = Scenario(**{**sc.__dict__, "measure": broken, "instance": 8})
+    ms = [BatchMission(s, _spec(sc, "IL", seed), tmp_path / f"m{i}.mcap")
+          for i, (s, seed) in enumerate([(sc, 1), (bad, 2), (sc, 3)])]
+    out = record_batch(ms, d, batch_size=3)
+    assert [o.status for o in out] == ["complete", "failed", "complete"]
+    assert "sensor fault at step 10" in out[1].error
+    log = open_log(tmp_path / "m1.mcap")
+    assert log.status == "failed" and "sensor fault" in log.error and log.steps_recorded == 10
+    for i, seed in ((0, 1), (2, 3)):
+        _single_log(tmp_path / f"s{i}.mcap", sc, d, _spec(sc, "IL", seed), None)
+    single = open_log(tmp_path / "s0.mcap")
+    np.testing.assert_array_equal(open_log(tmp_path / "m0.mcap")["/vehicles/measurement"]["z_phi"],
+                                  single["/vehicles/measurement"]["z_phi"])
+
+
+def test_batch_size_and_memory_budget():
+    assert batch_size_for(10, n_steps=176, n_sites=8, n_states=24, batch_size=3) == 3
+    assert batch_size_for(2, n_steps=176, n_sites=8, n_states=24, batch_size=64) == 2
+    from recorders.batch import mission_bytes
+
+    per = mission_bytes(176, 8, 24, own_covariance=True)
+    size = batch_size_for(1000, n_steps=176, n_sites=8, n_states=24, memory_bytes=10 * per)
+    assert size == 10 and size * per <= 10 * per
+    with pytest.raises(PursuitError, match="batch_size"):
+        batch_size_for(3, n_steps=1, n_sites=1, n_states=1, batch_size=0)
+
+
+def test_bad_inputs_are_named(sc):
+    d = _design(sc, "naive")
+    with pytest.raises(PursuitError, match="2 scenarios but 1 mission specs"):
+        run_batch([sc, sc], d, _specs(sc, "IL", [1]))
+    with pytest.raises(PursuitError, match="MissionSpec"):
+        run_batch([sc], d, [{"channel": "IL", "seed": 1}])
+    with pytest.raises(PursuitError, match="ControllerDesign"):
+        run_batch([sc], "naive", _specs(sc, "IL", [1]))
+    with pytest.raises(PursuitError, match="r_phi_multipliers"):  # 3 for a fleet of 4
+        run_batch([sc], d, _specs(sc, "IL", [1], r_phi_multipliers=[1.0, 2.0, 3.0]))
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    sys.path.insert(0, sys.argv[2])
+    import numpy as np
+    from test_batch_child import build
+    from recorders.batch import BatchMission, record_batch
+    from recorders import batch_recorder
+    sc, d, spec = build()
+    step = batch_recorder.BatchRecorder.step
+    def slow_step(self, t, **cols):
+        print("start", t, flush=True)
+        step(self, t, **cols)
+        print("done", t, flush=True)
+        time.sleep(0.002)
+    batch_recorder.BatchRecorder.step = slow_step
+    ms = [BatchMission(sc, spec(s), f"{sys.argv[1]}/m{s}.mcap") for s in range(6)]
+    record_batch(ms, d, batch_size=6)
+    """
+)
+_CHILD_SUPPORT = textwrap.dedent(
+    """
+    import sys
+    from test_mission import _scenario, ALPHA, BETA, R_PHI
+    from recorders.controllers import design_controller
+    from recorders.mission import MissionSpec
+    def build():
+        sc = _scenario()
+        d = design_controller("naive", model=sc.model, local_model=sc.local_model, G=sc.G,
+                              r_phi=R_PHI, alpha=ALPHA, beta=BETA)
+        return sc, d, lambda seed: MissionSpec.for_scenario(
+            sc, channel="IL", alpha=ALPHA, beta=BETA, r_phi=R_PHI, seed=seed)
+    """
+)
+
+
+def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_path):
+    """A child records a batch of 6 missions and is SIGKILLed inside the recording of step 40.
+
+    Every log of the batch must read back as truncated with whole steps 0..k−1,
+    t_done + 1 ≤ k ≤ t_start + 1: at most the step in progress is lost, in each log.
+    """
+    from pursuit_replay.replay import TruncatedLogWarning
+
+    (tmp_path / "test_batch_child.py").write_text(_CHILD_SUPPORT)
+    tests_dir = os.path.dirname(__file__)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), tests_dir, *sys.path]))
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path), str(tmp_path)],
+                             stdout=subprocess.PIPE, text=True, env=env)
+    lines = []
+    assert child.stdout is not None
+    for line in child.stdout:
+        lines.append(line.split())
+        if line.startswith("start") and int(line.split()[1]) >= 40:
+            break
+    child.send_signal(signal.SIGKILL)
+    rest, _ = child.communicate(timeout=30)
+    lines += [ln.split() for ln in rest.splitlines()]
+    assert child.returncode == -signal.SIGKILL
+    t_start = max(int(t) for kind, t in lines if kind == "start")
+    t_done = max(int(t) for kind, t in lines if kind == "done")
+    assert 39 <= t_done < T - 1
+    for s in range(6):
+        with pytest.warns(TruncatedLogWarning):
+            log = open_log(tmp_path / f"m{s}.mcap")
+        assert log.truncated and log.status == "incomplete"
+        counts = set(log.message_counts.values())
+        assert len(counts) == 1, "every recovered step is whole"
+        k = counts.pop()
+        assert t_done + 1 <= k <= t_start + 1
+
+
+# ---------------------------------------------------------------------------------------------
+# a heterogeneous fleet, the log's time origin
+
+
+@pytest.mark.parametrize("name, channel", [("naive", "IL"), ("lower-bound", "PC")])
+def test_heterogeneous_fleet_batched_equals_run_mission(sc, tmp_path, name, channel):
+    """Per-vehicle Rφ (r_phi_multipliers): the sensors draw with variance r_phi·m_j, as
+    run_mission; the batched numbers are its numbers and the logs its bytes."""
+    d = _design(sc, name)
+    m = (0.5, 1.0, 2.0, 4.0)
+    seeds = [2, 9, 4]
+    specs = _specs(sc, channel, seeds, r_phi_multipliers=m)
+    single = [_single(sc, d, sp) for sp in specs]
+    own = run_batch([sc] * 3, d, specs, batch_size=2, share_covariance=False)
+    plain = run_batch([sc] * 3, d, _specs(sc, channel, seeds), share_covariance=False)
+    for a, b, c in zip(single, own, plain):
+        assert b.config == a.config
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+        # the sensor noise is scaled per vehicle: at step 0 both fleets sit at the same
+        # positions (q̃ = 0) and draw the same standard normals, so the noise of vehicle j is
+        # the plain fleet's times sqrt(m_j) exactly
+        phi0 = sc.measure(0, b.vehicle_xy[0]) - sc.level
+        np.testing.assert_array_equal(b.vehicle_xy[0], c.vehicle_xy[0])
+        np.testing.assert_allclose((b.z_phi[0] - phi0) / (c.z_phi[0] - phi0), np.sqrt(m),
+                                   rtol=1e-12)
+    att = _att(sc, d, specs[0])
+    for sp, i in zip(specs, range(3)):
+        _single_log(tmp_path / f"single-{i}.mcap", sc, d, sp, att)
+    out = record_batch([BatchMission(sc, sp, tmp_path / f"b-{i}.mcap")
+                        for i, sp in enumerate(specs)], d, attachments=att, record_field=True,
+                       batch_size=3, share_covariance=False)
+    assert [o.status for o in out] == ["complete"] * 3
+    for i in range(3):
+        assert (tmp_path / f"b-{i}.mcap").read_bytes() == (tmp_path / f"single-{i}.mcap").read_bytes()
+
+
+def test_v2_log_times_start_at_start_time(sc, tmp_path):
+    """A configuration with a time origin (schema version 2): the batched logs' MCAP log times
+    are start_time + step·dt_s·time_unit_s (calendar arithmetic of datetime, read back with
+    mcap's own reader), and the bytes are MissionRecorder's."""
+    from datetime import datetime, timedelta, timezone
+
+    from mcap.reader import make_reader
+
+    d = _design(sc, "naive")
+    origin = {"start_time": "2014-06-01T04:30:00Z", "time_unit_s": 3600.0}
+    specs = _specs(sc, "IL", [1, 2])
+    cfgs = [{**mission_config(sc, d, sp), **origin} for sp in specs]
+    out = record_batch([BatchMission(sc, sp, tmp_path / f"b{i}.mcap", cfg)
+                        for i, (sp, cfg) in enumerate(zip(specs, cfgs))], d, batch_size=2,
+                       record_field=True)
+    assert [o.status for o in out] == ["complete"] * 2
+    epoch = datetime(1970, 1, 1, tzinfo=timezone.utc)
+    start = datetime(2014, 6, 1, 4, 30, tzinfo=timezone.utc)
+    want = [(start + timedelta(hours=sc.dt_s * k) - epoch) // timedelta(microseconds=1) * 1000
+            for k in range(T)]
+    for i, sp in enumerate(specs):
+        with open(tmp_path / f"b{i}.mcap", "rb") as f:
+            got = sorted({m.log_time for _, _, m in make_reader(f).iter_messages()})
+        assert got == want
+        _single_log(tmp_path / f"s{i}.mcap", sc, d, sp, None, extra_config=origin)
+        assert (tmp_path / f"b{i}.mcap").read_bytes() == (tmp_path / f"s{i}.mcap").read_bytes()
+        log = open_log(tmp_path / f"b{i}.mcap")
+        assert log.schema_version == "2" and log.config["start_time"] == origin["start_time"]
+
+
+# ---------------------------------------------------------------------------------------------
+# the campaign: sweeps and records fly through the batched engine
+
+CAMPAIGN_RECIPE = """
+name = "chained-mass"
+seed = 7
+n_sites = 8
+controllers = ["loners", "naive", "all-or-none"]
+record_field = false
+start_time = 2014-06-01T00:00:00Z
+[dataset]
+source = "chained-mass"
+members = 28
+steps = 176
+seed = 0
+[split]
+identification = 25
+simulation = 3
+[noise]
+r_phi = [0.1, 1.0]
+"""
+N_CAMPAIGN = 2 * 3 * 3
+
+
+def _logs(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*.mcap"))}
+
+
+def _stats(folder):
+    return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in sorted(folder.rglob("*.mcap"))}
+
+
+@pytest.fixture(scope="module")
+def campaign_ref(tmp_path_factory):
+    """A tiny recipe, its own scenario cache, and the one-at-a-time reference: every task
+    recorded by Campaign.record (run_mission + MissionRecorder), one BLAS thread as a worker."""
+    from recorders import recipes
+    from recorders.campaign import Campaign
+
+    root = tmp_path_factory.mktemp("campaign")
+    path = root / "tiny.toml"
+    path.write_text(CAMPAIGN_RECIPE)
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(root / "cache"))  # inherited by workers
+        camp = Campaign(recipes.load_recipe(str(path)))
+        assert len(camp.tasks) == N_CAMPAIGN
+        ref = root / "reference"
+
+        @single_threaded_blas
+        def record_all():
+            for t in camp.tasks:
+                camp.record(t, ref)
+
+        record_all()
+        yield {"recipe": path, "reference": ref, "root": root, "tasks": camp.tasks}
+
+
+def test_sweep_logs_are_identical_whatever_the_batch_size_and_worker_count(campaign_ref, tmp_path):
+    """(1 worker, batch 1), (2 workers, batch 64) and a Dask LocalCluster of worker processes
+    (adaptive batch): every log is the one-at-a-time reference's, byte for byte."""
+    import distributed
+
+    from recorders.sweep import run_sweep
+
+    ref = _logs(campaign_ref["reference"])
+    assert len(ref) == N_CAMPAIGN
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+        for workers, batch in ((1, 1), (2, 64)):
+            out = tmp_path / f"w{workers}-b{batch}"
+            res = run_sweep(campaign_ref["recipe"], out_dir=out, workers=workers,
+                            batch_size=batch, progress=False, analyze=False)
+            assert (res.n_recorded, res.failures) == (N_CAMPAIGN, ())
+            assert _logs(out) == ref, (workers, batch)
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                      dashboard_address=":0") as cluster:
+            out = tmp_path / "dask"
+            res = run_sweep(campaign_ref["recipe"], out_dir=out, progress=False, analyze=False,
+                            scheduler=cluster.scheduler_address)
+        assert (res.n_recorded, res.failures) == (N_CAMPAIGN, ())
+        assert _logs(out) == ref
+
+
+def test_resume_reruns_only_missing_cut_or_failed_logs(campaign_ref, tmp_path):
+    """A deleted, a cut, a corrupt (CRC) and a failed log are recorded again, identical to the
+    reference; every other log keeps its bytes and its mtime."""
+    import shutil
+
+    from pursuit_replay.cli import main
+    from recorders.recorder import MissionRecorder
+
+    out = tmp_path / "logs"
+    shutil.copytree(campaign_ref["reference"], out)
+    names = sorted(_logs(out))
+    gone, cut, flip, failed = names[0], names[5], names[9], names[-1]
+    (out / gone).unlink()
+    p = out / cut
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    data = bytearray((out / flip).read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2 :][:8])
+    (out / flip).write_bytes(bytes(data))
+    config = open_log(out / failed).config
+    with pytest.raises(RuntimeError, match="boom"):
+        with MissionRecorder(out / failed, config):
+            raise RuntimeError("boom")
+    before = _stats(out)
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+        rc = main(["sweep", str(campaign_ref["recipe"]), "--out", str(out), "--workers", "1",
+                   "--batch", "3", "--no-progress", "--no-analyze"])
+    assert rc == 0
+    ref = _logs(campaign_ref["reference"])
+    assert _logs(out) == ref
+    after = _stats(out)
+    redone = {gone, cut, flip, failed}
+    for name, mtime in before.items():
+        if name not in redone:
+            assert after[name] == mtime, name
+    assert not list(out.rglob("*.partial"))
+
+
+def test_record_command_flies_the_batch_path(campaign_ref, tmp_path, monkeypatch, capsys):
+    """``record --batch 4`` writes the reference's bytes without ever calling the one-mission
+    path (Campaign.record is made to raise); ``--batch 0`` is one line, exit 2."""
+    from pursuit_replay.cli import main
+    from recorders.campaign import Campaign
+
+    def no(self, *a, **k):
+        raise AssertionError("Campaign.record called: not the batch path")
+
+    monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+    monkeypatch.setattr(Campaign, "record", no)
+    out = tmp_path / "rec"
+    assert single_threaded_blas(main)(["record", str(campaign_ref["recipe"]), "--out", str(out),
+                                       "--batch", "4"]) == 0
+    assert _logs(out) == _logs(campaign_ref["reference"])
+    capsys.readouterr()
+    assert main(["record", str(campaign_ref["recipe"]), "--out", str(out), "--batch", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--batch must be a positive integer" in err[0]
+
+
+def test_a_failing_mission_of_a_chunk_fails_alone_with_its_own_log(campaign_ref, tmp_path,
+                                                                    monkeypatch):
+    """One task's scenario raises mid-mission: run_tasks reports it failed, its log (at its
+    final name) says why, the chunk's other logs are the reference's; no partial file left."""
+    from recorders import recipes
+    from recorders.campaign import Campaign
+
+    monkeypatch.setenv("PURSUIT_REPLAY_CACHE", str(campaign_ref["root"] / "cache"))
+    camp = Campaign(recipes.load_recipe(str(campaign_ref["recipe"])))
+    tasks = [t for t in camp.tasks if t.controller == "naive" and t.r_phi_scaled == 0.1]
+    assert len(tasks) == 3
+    bad = tasks[1]
+    sc = camp.scenario(bad.instance)
+
+    def broken(t, pos):
+        if t == 10:
+            raise ValueError("sensor fault at step 10")
+        return sc.measure(t, pos)
+
+    camp._scenarios[bad.instance] = Scenario(**{**sc.__dict__, "measure": broken})
+    out = tmp_path / "logs"
+    outcomes = single_threaded_blas(camp.run_tasks)(tasks, out, batch_size=3)
+    assert [o.status for o in outcomes] == ["complete", "failed", "complete"]
+    assert "sensor fault at step 10" in outcomes[1].error
+    _, one = single_threaded_blas(camp.record)(tasks[0], tmp_path / "one")  # as today
+    assert outcomes[0].normalised_rms == one.estimation_rms / camp.scenario_set().identification_rms
+    log = open_log(out / bad.filename)
+    assert log.status == "failed" and log.steps_recorded == 10 and "sensor fault" in log.error
+    ref = campaign_ref["reference"]
+    for t in (tasks[0], tasks[2]):
+        assert (out / t.filename).read_bytes() == (ref / t.filename).read_bytes()
+    assert not list(out.rglob("*.partial"))
