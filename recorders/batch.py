@@ -58,7 +58,7 @@ from scipy.linalg import lapack
 
 from pursuit_replay.errors import DesignError, PursuitError
 
-from .channels import make_channel, probability_vector
+from .channels import make_channel
 from .controllers import ControllerDesign
 from .mission import MissionResult, MissionSpec, Scenario, mission_config
 from .scenarios import BilinearField, ChainedMassField
@@ -517,8 +517,7 @@ class _Draw:
     def __init__(self, spec: MissionSpec, n_sites: int) -> None:
         self.spec = spec
         self.n = n_sites
-        self.alpha = probability_vector("alpha", spec.alpha, n_sites)
-        self.beta = probability_vector("beta", spec.beta, n_sites)
+        self.alpha, self.beta = spec.probabilities(n_sites)
         self.r_phi = spec.r_phi_vector(n_sites)  # a float, or (N,) for a heterogeneous fleet
 
     def streams(self) -> tuple[list[np.random.SeedSequence], Any]:

@@ -358,6 +358,13 @@ class MissionSpec:
                    r_phi_scaled=float(r_phi) / scenario.mean_abs_G**2, r_q=r_q, q_q=q_q,
                    seed=seed, burst_length=burst_length, r_phi_multipliers=r_phi_multipliers)
 
+    def probabilities(self, n_sites: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(α, β)`` as length-N vectors: one value given for all sites is broadcast."""
+        def vec(name: str, v: tuple[float, ...]) -> np.ndarray:
+            return probability_vector(name, v[0] if len(v) == 1 else v, n_sites)
+
+        return vec("alpha", self.alpha), vec("beta", self.beta)
+
     def r_phi_vector(self, n_sites: int) -> float | np.ndarray:
         """The true R_φ the sensors draw with: the scalar ``r_phi``, or ``(N,)`` per vehicle."""
         return _per_vehicle_r_phi(self.r_phi, self.r_phi_multipliers, n_sites)
@@ -394,8 +401,9 @@ def mission_config(
     """
     n = scenario.n_sites
     cfg = spec.to_config()
-    cfg["alpha"] = [float(v) for v in probability_vector("alpha", spec.alpha, n)]
-    cfg["beta"] = [float(v) for v in probability_vector("beta", spec.beta, n)]
+    alpha_v, beta_v = spec.probabilities(n)
+    cfg["alpha"] = [float(v) for v in alpha_v]
+    cfg["beta"] = [float(v) for v in beta_v]
     cfg.update({
         "schema_version": schema.SCHEMA_VERSION,
         "package_version": _package_version,
@@ -447,8 +455,9 @@ def mission_attachments(
     ):
         # the recorder wants array names that are identifiers: "model.A" -> "model_A"
         arrays[name.replace(".", "_")] = value
-    arrays["channel_alpha"] = np.asarray(spec.alpha, float)
-    arrays["channel_beta"] = np.asarray(spec.beta, float)
+    alpha_v, beta_v = spec.probabilities(scenario.n_sites)
+    arrays["channel_alpha"] = np.asarray(alpha_v, float)
+    arrays["channel_beta"] = np.asarray(beta_v, float)
     if spec.burst_length is not None:
         arrays["channel_burst_length"] = np.asarray(spec.burst_length, float)
     if spec.r_phi_multipliers is not None:
@@ -495,8 +504,7 @@ def run_mission(
     if not isinstance(spec, MissionSpec):
         raise PursuitError(f"spec must be a MissionSpec, got {type(spec).__name__}")
     n = scenario.n_sites
-    alpha_v = probability_vector("alpha", spec.alpha, n)
-    beta_v = probability_vector("beta", spec.beta, n)
+    alpha_v, beta_v = spec.probabilities(n)
     if design.n_sites != n:
         raise DesignError(
             f"controller {design.name} was designed for N={design.n_sites} sites, the scenario "

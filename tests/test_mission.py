@@ -163,6 +163,21 @@ def test_controllers_see_the_same_losses_for_the_same_seed():
     np.testing.assert_array_equal(a.p_tilde_hat, c.p_tilde_hat)  # deterministic
 
 
+def test_one_probability_for_all_sites_equals_the_same_value_given_per_site():
+    """MissionSpec takes "one per site, or one for all": a scalar α, β flies (and records) the
+    mission of the broadcast vector."""
+    sc = _scenario()
+    n = sc.n_sites
+    one = _spec(sc, seed=5, alpha=0.8, beta=0.7)
+    each = _spec(sc, seed=5, alpha=[0.8] * n, beta=[0.7] * n)
+    assert one.alpha == (0.8,) and each.alpha == (0.8,) * n
+    d = _design(sc, "naive")
+    a, b = run_mission(sc, d, one), run_mission(sc, d, each)
+    np.testing.assert_array_equal(a.sensor_delivered, b.sensor_delivered)
+    np.testing.assert_array_equal(a.p_tilde_hat, b.p_tilde_hat)
+    assert mission_config(sc, d, one)["alpha"] == [0.8] * n
+
+
 def test_recorder_receives_every_topic_every_step():
     sc = _scenario()
     rec = FakeRecorder()
