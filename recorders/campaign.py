@@ -10,7 +10,9 @@ a few lines:
   of controller designs and of their encoded ``model.npz`` attachments (one per controller and
   noise level, shared by every instance), one :class:`~recorders.mission.MissionSpec` per task
   (the Rφ scaling is done here, once), and :meth:`Campaign.run_tasks`, the one call that flies a
-  chunk of tasks sharing a design (a sweep worker calls it, and so can a batched engine);
+  chunk of tasks (a sweep worker calls it): the tasks of each design advance together in the
+  batched engine (:mod:`recorders.batch`), each log byte for byte the log of a mission flown
+  alone;
 * :func:`record_mission` — fly one mission and write its log to a temporary name in the target
   folder, renamed into place when the log is closed; never through a symlink; a write failure
   (disk full, a file-size limit) removes the partial file;
@@ -539,8 +541,8 @@ class Campaign:
         advance together; ``None`` picks it from a memory budget,
         :func:`recorders.batch.batch_size_for`); lossless missions share one covariance
         recursion and still make their own solves, so every log is byte for byte the one
-        :meth:`record` writes, whatever the batch size. Each log is written to its temporary name and renamed into place, as
-        :func:`record_mission` does. A batch that raises is flown again mission by mission, so
+        :meth:`record` writes, whatever the batch size. Each log is written to its temporary
+        name and renamed into place, as :func:`record_mission` does. A batch that raises is flown again mission by mission, so
         a mission that raises is reported ``failed`` (its log says why) and never stops the
         others; a failure of the environment (disk full, a file-size limit) stops the chunk,
         removes its partial files and propagates.
