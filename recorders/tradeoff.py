@@ -79,12 +79,12 @@ import numpy as np
 from pursuit_replay.errors import RecipeError
 
 from .recipes import (
+    MissionTask,
     Recipe,
     apply_overrides,
     builtin_recipes,
     controller_channel,
     mission_seed,
-    noise_label,
     parse_recipe,
 )
 
@@ -302,23 +302,16 @@ class StudyPoint:
 
 
 @dataclass(frozen=True)
-class StudyTask:
-    """One mission of a study (duck-types :class:`recorders.recipes.MissionTask` for the sweep)."""
+class StudyTask(MissionTask):
+    """One mission of a study: a :class:`recorders.recipes.MissionTask` of one grid point."""
 
-    point: str
-    dataset: str
-    instance: int
-    controller: str
-    channel: str
-    r_phi_scaled: float
-    seed: int
+    point: str = ""
 
     @property
     def filename(self) -> str:
         """The log's path: the point's folder, then the sweep's layout
         (:attr:`recorders.recipes.MissionTask.filename`), so no two tasks share a file."""
-        return (f"{self.point}/{self.dataset}/{self.controller}/"
-                f"rphi-{noise_label(self.r_phi_scaled)}/instance-{self.instance:03d}.mcap")
+        return f"{self.point}/{super().filename}"
 
 
 @dataclass(frozen=True)
@@ -357,7 +350,7 @@ class Study:
                             s = mission_seed(r.seed, r.name, k)
                         else:
                             s = mission_seed(r.seed, f"{r.name}/{p.id}", k, c, rp)
-                        out.append(StudyTask(p.id, r.name, int(k), c, ch, float(rp), s))
+                        out.append(StudyTask(r.name, int(k), c, ch, float(rp), s, point=p.id))
         return out
 
     def describe(self) -> str:
