@@ -59,7 +59,7 @@ from scipy.linalg import lapack
 from pursuit_replay.errors import DesignError, PursuitError
 
 from .channels import make_channel
-from .controllers import ControllerDesign
+from .controllers import ControllerDesign, runtime_gradient
 from .mission import MissionResult, MissionSpec, Scenario, mission_config
 from .scenarios import BilinearField, ChainedMassField
 from .threads import single_threaded_blas
@@ -225,23 +225,6 @@ class _Measure:
 # the filter and controller, batched
 
 
-def _runtime_gradient(design: ControllerDesign, G: np.ndarray) -> np.ndarray | None:
-    """``G`` as :class:`~recorders.controllers.ControllerRuntime` uses it: (T, N), or None
-    (constant: set once at the start)."""
-    sysm = design.system
-    big_n = sysm.n_sites
-    g = np.asarray(G, dtype=float)
-    if g.ndim == 1:
-        g = g[None, :]
-    if g.ndim != 2 or g.shape[1] != big_n:
-        raise DesignError(f"runtime G must have shape (T, N={big_n}), got {g.shape}")
-    g = np.abs(g)
-    bad = ~(np.isfinite(g) & (g > 0))
-    if bad.any():
-        g = np.where(bad, np.broadcast_to(sysm.G, g.shape), g)
-    return g
-
-
 class _BatchFilter:
     """:class:`~recorders.estimators.NetworkedKalmanFilter` and the LQG feedback of
     :class:`~recorders.controllers.ControllerRuntime` for B missions (see the module docstring)."""
@@ -286,7 +269,7 @@ class _BatchFilter:
         self._Gcur = np.array(sysm.G)
         self._K = np.ascontiguousarray(design.K_pred)
         self._umax = sysm.fleet.umax
-        g = _runtime_gradient(design, G)
+        g = runtime_gradient(sysm, G)
         if np.all(g == g[0]):
             self._set_gradient(g[0])
             g = None

@@ -111,6 +111,7 @@ __all__ = [
     "PAPER_PAIRING",
     "ControllerDesign",
     "ControllerRuntime",
+    "runtime_gradient",
     "design_controller",
     "lqr",
     "modified_riccati",
@@ -564,6 +565,30 @@ class ControllerDesign:
         return d
 
 
+def runtime_gradient(system: Any, G: Any) -> np.ndarray:
+    """The measured gradient magnitudes ``|G_j(t)|`` a runtime filter uses, as ``(T, N)``.
+
+    A step and site with no usable gradient (not finite, or zero) keeps the design gradient
+    ``system.G`` there.
+
+    Raises
+    ------
+    DesignError
+        ``G`` is not ``(N,)`` or ``(T, N)`` for the system's N sites.
+    """
+    big_n = system.n_sites
+    g = np.asarray(G, dtype=float)
+    if g.ndim == 1:
+        g = g[None, :]
+    if g.ndim != 2 or g.shape[1] != big_n:
+        raise DesignError(f"runtime G must have shape (T, N={big_n}), got {g.shape}")
+    g = np.abs(g)
+    bad = ~(np.isfinite(g) & (g > 0))
+    if bad.any():
+        g = np.where(bad, np.broadcast_to(system.G, g.shape), g)
+    return g
+
+
 class ControllerRuntime:
     """One mission's running controller: the filter state and the feedback.
 
@@ -593,15 +618,7 @@ class ControllerRuntime:
         if G is None:
             self._G = None
         else:
-            g = np.asarray(G, dtype=float)
-            if g.ndim == 1:
-                g = g[None, :]
-            if g.ndim != 2 or g.shape[1] != big_n:
-                raise DesignError(f"runtime G must have shape (T, N={big_n}), got {g.shape}")
-            g = np.abs(g)
-            bad = ~(np.isfinite(g) & (g > 0))
-            if bad.any():  # no usable gradient at a step: keep the design gradient there
-                g = np.where(bad, np.broadcast_to(sysm.G, g.shape), g)
+            g = runtime_gradient(sysm, G)
             if np.all(g == g[0]):  # constant in time (chained mass): set it once
                 self.filter.set_gradient(g[0])
                 g = None
