@@ -7,20 +7,25 @@ and ``run(args) -> int``. Those modules import their heavy dependencies inside `
 ``recorders`` (DESIGN.md).
 
 Bad input never shows a traceback: a :class:`~pursuit_replay.errors.PursuitError` or an OS error
-prints one line naming the problem and exits 2. Set ``PURSUIT_REPLAY_DEBUG=1`` to see tracebacks.
+prints one line naming the problem and exits 2. Warnings raised while a command runs (an
+identification that falls back, a member left out) print as one line each,
+``pursuit-replay COMMAND: warning: MESSAGE``, not in Python's two-line format with a source line.
+Set ``PURSUIT_REPLAY_DEBUG=1`` to see tracebacks and Python's own warning format.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 
 from .errors import PursuitError, is_environment_error
 
-__all__ = ["main", "build_parser", "COMMANDS", "CommandImportError"]
+__all__ = ["main", "build_parser", "one_line_warnings", "COMMANDS", "CommandImportError"]
 
 #: name -> module implementing it
 COMMANDS: dict[str, str] = {
@@ -86,7 +91,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     debug = os.environ.get("PURSUIT_REPLAY_DEBUG") == "1"
     try:
-        return int(args._run(args) or 0)
+        with contextlib.nullcontext() if debug else one_line_warnings(f"pursuit-replay {args.command}"):
+            return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print("pursuit-replay: interrupted", file=sys.stderr)
         return 130
@@ -96,6 +102,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = str(exc) if isinstance(exc, PursuitError) else _os_message(exc)
         print(f"pursuit-replay {args.command}: error: {msg}", file=sys.stderr)
         return 1 if is_environment_error(exc) else 2
+
+
+@contextlib.contextmanager
+def one_line_warnings(prog: str) -> Iterator[None]:
+    """Show every warning raised inside the block as ``PROG: warning: MESSAGE`` on stderr.
+
+    Filters are untouched (a warning Python would hide stays hidden, ``-W error`` still raises);
+    only the display changes: one line, no source line, no file name. The previous display
+    function is restored on exit.
+    """
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: object = None, line: str | None = None) -> None:
+        text = " ".join(str(message).split())
+        print(f"{prog}: warning: {text}", file=sys.stderr)
+
+    saved = warnings.showwarning
+    warnings.showwarning = show  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        warnings.showwarning = saved
 
 
 def _os_message(exc: OSError) -> str:

@@ -167,9 +167,9 @@ def run(args: argparse.Namespace) -> int:
     from recorders.recipes import mission_count
 
     batch = check_batch(args.batch)
-    out = check_out_dir(args.out)
     check_mission_count(mission_count(recipe), max_missions=args.max_missions, yes=args.yes,
                         what=f"{recipe.origin}")
+    out = check_out_dir(args.out)  # only now, so that refused input leaves no folder behind
     campaign = Campaign(recipe, use_cache=not args.no_cache, progress=True)
     tasks = campaign.tasks
     with lock_folder(out, command="record"):

@@ -89,8 +89,6 @@ def run(args: argparse.Namespace) -> int:
     # validate everything before anything runs
     if args.scheduler is not None:
         check_scheduler_address(args.scheduler)
-    if args.out:
-        check_out_dir(args.out)
     loaded = [_recipes.load_recipe(src) for src in args.recipes]
     controllers = (
         _recipes.parse_name_list(args.controllers, option="--controllers")
