@@ -20,9 +20,13 @@ Figures (:meth:`StudyAnalysis.write_figures`) follow :mod:`pursuit_replay.figure
 object API on the Agg canvas, the same controller colours, labelled axes with units.
 
 Statistics. ``ci95 = t_{0.975, n−1} s / √n`` over the n missions (instances) of a row, s the
-sample standard deviation of the per-mission site-mean error. A difference of two rows has the
-half width √(ci_a² + ci_b²), which is conservative here: studies use common random numbers, so
-paired differences would be tighter. The "best" lossy controller of a cell is the one with the
+sample standard deviation of the per-mission site-mean error. A difference of two rows (a
+benefit of communication, one fleet against another) is paired: the two rows' missions are
+matched by held-out instance (and by the values of the axes pooled over), which they share, and
+the half width is ``t_{0.975, n−1} s_d / √n`` over the n differences — tighter than the unpaired
+√(ci_a² + ci_b²) when the instance explains much of the error, as it does here. Rows whose
+missions do not match one to one (a mission left out on one side) fall back to the unpaired
+form. The "best" lossy controller of a cell is the one with the
 lowest mean, a selection that favours communication slightly when the lossy controllers are
 within noise of each other.
 
@@ -155,6 +159,29 @@ def _t975(n: int) -> float:
     return float(stdtrit(max(n - 1, 1), 0.975))
 
 
+#: per row (:func:`_row_key`): each mission's site-mean error by its pairing key (the pooled
+#: axes' values and the instance), for paired differences between rows
+Samples = dict[tuple[Any, ...], dict[tuple[Any, ...], float]]
+
+
+def _row_key(row: Mapping[str, Any], by: Sequence[str]) -> tuple[Any, ...]:
+    return (row["dataset"], row["controller"], row["channel"],
+            float(f"{row['r_phi_scaled']:.10g}"), *(_hashable(row.get(a)) for a in by))
+
+
+def _difference_half_width(a: Mapping[tuple[Any, ...], float] | None,
+                           b: Mapping[tuple[Any, ...], float] | None,
+                           ci_a: float | None, ci_b: float | None) -> float | None:
+    """95 % half width of mean(a) − mean(b): paired when both rows hold the same missions'
+    keys (n ≥ 2), else the unpaired √(ci_a² + ci_b²) (None when either is unknown)."""
+    if a is not None and b is not None and len(a) > 1 and a.keys() == b.keys():
+        d = np.array([a[k] - b[k] for k in sorted(a)])
+        return _t975(d.size) * float(np.std(d, ddof=1)) / math.sqrt(d.size)
+    if ci_a is None or ci_b is None:
+        return None
+    return math.sqrt(ci_a**2 + ci_b**2)
+
+
 def group_missions(
     results: Sequence[MissionRms], *, by: Sequence[str]
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -164,6 +191,13 @@ def group_missions(
     mission with the same dataset, controller, channel, noise level, every axis value found
     and instance). Axes not in ``by`` are pooled; each row says which (``pooled``).
     """
+    rows, left, _ = _group(results, by=by)
+    return rows, left
+
+
+def _group(
+    results: Sequence[MissionRms], *, by: Sequence[str]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], Samples]:
     good = [r for r in results if r.reason is None]
     left = [{"kind": "left_out", "path": r.path, "reason": r.reason, "detail": r.detail}
             for r in results if r.reason is not None]
@@ -173,6 +207,7 @@ def group_missions(
         channels.setdefault(str(r.config["controller"]), set()).add(str(r.config["channel"]))
     seen: dict[tuple[Any, ...], str] = {}
     groups: dict[tuple[Any, ...], list[tuple[MissionRms, float]]] = {}
+    pairs: dict[tuple[Any, ...], dict[tuple[Any, ...], float]] = {}
     for r in sorted(good, key=lambda m: m.path):
         cfg = r.config
         ctrl = str(cfg["controller"])
@@ -190,7 +225,10 @@ def group_missions(
                *(_axis_value(cfg, a) for a in by))
         err = float(np.mean(r.normalized_rms_error))  # type: ignore[arg-type]
         groups.setdefault(key, []).append((r, err))
+        pair = (*(_axis_value(cfg, a) for a in all_axes if a not in by), int(cfg["instance"]))
+        pairs.setdefault(key, {})[pair] = err
     rows: list[dict[str, Any]] = []
+    samples: Samples = {}
     pooled = [a for a in all_axes if a not in by]
     for key, items in groups.items():
         e = np.asarray([x for _, x in items])
@@ -218,9 +256,10 @@ def group_missions(
         row["pooled"] = pooled
         row["length_units"] = str(cfg0.get("length_units", "L"))
         rows.append(row)
+        samples[_row_key(row, by)] = pairs[key]
     rows.sort(key=lambda w: (w["dataset"], *(_sort_value(w.get(a)) for a in by),
                              _controller_key(w["controller"]), w["r_phi_scaled"]))
-    return rows, left
+    return rows, left, samples
 
 
 def _sort_value(v: Any) -> tuple[int, Any]:
@@ -252,8 +291,8 @@ class CommunicationCell:
     """Value of communication at one (noise level, link quality) of one group.
 
     ``benefit`` = Loners' error − the best lossy coupled controller's (> 0: communicating
-    pays); ``half_width`` its 95 % half width √(ci_a² + ci_b²); ``clear`` when
-    |benefit| > half_width.
+    pays); ``half_width`` its 95 % half width, paired by instance (module docstring);
+    ``clear`` when |benefit| > half_width.
     """
 
     dataset: str
@@ -306,7 +345,12 @@ class VehiclesNeeded:
 
 @dataclass(frozen=True)
 class EqualCost:
-    """Fleets of one cost compared, for one controller, noise level and group."""
+    """Fleets of one cost compared, for one controller, noise level and group.
+
+    ``fleets``: (label, error, ci95, n) per fleet; ``half_widths``: (a, b, h) with h the 95 %
+    half width of error(a) − error(b), paired by instance (module docstring) — read it with
+    :meth:`difference_half_width`.
+    """
 
     dataset: str
     controller: str
@@ -314,10 +358,19 @@ class EqualCost:
     group: tuple[tuple[str, Any], ...]
     cost: float
     fleets: tuple[tuple[str, float, float | None, int], ...]  # (label, error, ci95, n)
+    half_widths: tuple[tuple[str, str, float | None], ...] = ()
 
     @property
     def best(self) -> str:
         return min(self.fleets, key=lambda f: f[1])[0]
+
+    def difference_half_width(self, a: str, b: str) -> float | None:
+        """The 95 % half width of error(a) − error(b) (paired where the missions match)."""
+        for x, y, h in self.half_widths:
+            if {x, y} == {a, b}:
+                return h
+        ci = {f[0]: f[2] for f in self.fleets}
+        return _difference_half_width(None, None, ci[a], ci[b])
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "equal_cost", "dataset": self.dataset, "controller": self.controller,
@@ -510,8 +563,9 @@ class StudyAnalysis:
             wins: dict[str, list[tuple[float, bool]]] = {}
             for e in sorted(items, key=lambda e: e.r_phi_scaled):
                 fl = sorted(e.fleets, key=lambda f: f[1])
-                (b, eb, cb, _), (_, eo, co, _) = fl[0], fl[1]
-                sure = cb is not None and co is not None and eo - eb > math.hypot(cb, co)
+                (b, eb, _, _), (o, eo, _, _) = fl[0], fl[1]
+                half = e.difference_half_width(b, o)
+                sure = half is not None and eo - eb > half
                 wins.setdefault(b, []).append((e.r_phi_scaled, sure))
             parts = []
             for fleet, at in sorted(wins.items(), key=lambda kv: kv[1][0][0]):
@@ -550,7 +604,8 @@ def _group_text(group: Sequence[tuple[str, Any]]) -> str:
     return " (" + ", ".join(f"{_SHORT.get(a, a)} {_label(_hashable(v), a)}" for a, v in group) + ")"
 
 
-def _communication(rows: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list[CommunicationCell]:
+def _communication(rows: Sequence[Mapping[str, Any]], by: Sequence[str],
+                   samples: Samples | None = None) -> list[CommunicationCell]:
     if "link_quality" not in by:
         return []
     others = [a for a in by if a != "link_quality"]
@@ -569,8 +624,9 @@ def _communication(rows: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list
         if lon is None or not lossy or q is None:
             continue
         best = min(lossy, key=lambda w: w["normalized_rms_error"])
-        ca, cb = lon["ci95"], best["ci95"]
-        half = math.sqrt(ca**2 + cb**2) if ca is not None and cb is not None else None
+        sm = samples or {}
+        half = _difference_half_width(sm.get(_row_key(lon, by)), sm.get(_row_key(best, by)),
+                                      lon["ci95"], best["ci95"])
         out.append(CommunicationCell(ds, group, float(q), r, best["controller"],
                                      best["normalized_rms_error"], lon["normalized_rms_error"],
                                      lon["normalized_rms_error"] - best["normalized_rms_error"], half))
@@ -609,7 +665,8 @@ def _vehicles(rows: Sequence[Mapping[str, Any]], by: Sequence[str],
     return out
 
 
-def _equal_cost(rows: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list[EqualCost]:
+def _equal_cost(rows: Sequence[Mapping[str, Any]], by: Sequence[str],
+                samples: Samples | None = None) -> list[EqualCost]:
     fleet_axes = {"n_sites", "r_phi_multipliers"}
     if not fleet_axes & set(by):
         return []
@@ -629,9 +686,16 @@ def _equal_cost(rows: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list[Eq
     for (ds, ctrl, r, group, cost), fleets in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][3]), kv[0][4], _controller_key(kv[0][1]), kv[0][2])):
         if len(fleets) < 2:
             continue
+        sm = samples or {}
+        names = sorted(fleets)
+        halves = tuple(
+            (a, b, _difference_half_width(sm.get(_row_key(fleets[a], by)),
+                                          sm.get(_row_key(fleets[b], by)),
+                                          fleets[a]["ci95"], fleets[b]["ci95"]))
+            for i, a in enumerate(names) for b in names[i + 1:])
         out.append(EqualCost(ds, ctrl, r, group, cost, tuple(
             (name, float(w["normalized_rms_error"]), w["ci95"], int(w["n_missions"]))
-            for name, w in sorted(fleets.items()))))
+            for name, w in sorted(fleets.items())), halves))
     return out
 
 
@@ -694,13 +758,13 @@ def analyze_study(
             raise LogError(
                 f"--by {','.join(missing)}: no log names {'it' if len(missing) == 1 else 'them'} "
                 f"as a study axis; axes found: {', '.join(found) or 'none (not a study)'}")
-    rows, left = group_missions(results, by=by)
+    rows, left, samples = _group(results, by=by)
     return StudyAnalysis(
         rows=tuple(rows), axes=tuple(found), by=tuple(by), left_out=tuple(left),
         n_logs=len(results), target=target,
-        communication=tuple(_communication(rows, by)),
+        communication=tuple(_communication(rows, by, samples)),
         vehicles=tuple(_vehicles(rows, by, target)),
-        equal_cost=tuple(_equal_cost(rows, by)),
+        equal_cost=tuple(_equal_cost(rows, by, samples)),
     )
 
 
@@ -866,8 +930,8 @@ def equal_cost_curves(analysis: StudyAnalysis, path: str | os.PathLike, *, dpi: 
                     if name in f and ref in f:
                         xs.append(e.r_phi_scaled)
                         ys.append(f[name][1] - f[ref][1])
-                        ca, cb = f[name][2], f[ref][2]
-                        es.append(math.sqrt(ca**2 + cb**2) if ca is not None and cb is not None else 0.0)
+                        h = e.difference_half_width(name, ref)
+                        es.append(0.0 if h is None else h)
                 if xs:
                     ax.errorbar(xs, ys, yerr=es, fmt=styles[si % len(styles)], ms=3.5, lw=1.2,
                                 capsize=2, color=_color(c.split(" (")[0], k),

@@ -34,6 +34,7 @@ from pursuit_replay.errors import RecipeError
 from pursuit_replay.tradeoff import (
     StudyAnalysis,
     _communication,
+    _group,
     _crossings,
     _equal_cost,
     _vehicles,
@@ -563,3 +564,94 @@ def test_a_campaigns_static_config_is_json_and_never_replaces_the_content_hashes
         Campaign(recipe, config={"fleet_cost": float("nan")})
     c = Campaign(recipe, config={"axes": ("link_quality",), "fleet_cost": 40})
     assert c.static_config == {"axes": ["link_quality"], "fleet_cost": 40}
+
+
+# --------------------------------------------------------------------------------------------
+# Differences of rows are paired by instance (common held-out members)
+# --------------------------------------------------------------------------------------------
+
+
+def _synthetic_results(errors, *, axes, **cfg_extra):
+    """MissionRms per (controller, axis values, instance) with a given site-mean error."""
+    from pursuit_replay.analysis import MissionRms
+
+    out = []
+    for ctrl, extra, inst, e in errors:
+        cfg = {"dataset": "d", "controller": ctrl, "channel": "ge", "r_phi_scaled": 0.1,
+               "instance": inst, "identification_rms": 2.0, "axes": list(axes),
+               **cfg_extra, **extra}
+        out.append(MissionRms(f"{ctrl}-{sorted(extra.items())}-{inst}.mcap", cfg,
+                              np.full(3, 2.0 * e), 176, 100))
+    return out
+
+
+def test_benefit_interval_is_the_paired_t_interval_over_instances():
+    """Instances dominate the error (common to both controllers): the paired interval is
+    scipy's ttest_rel interval, far tighter than the unpaired one."""
+
+
+    rng = np.random.default_rng(7)
+    n = 12
+    instance_effect = rng.normal(0.0, 0.3, n)
+    lon = 1.0 + instance_effect + rng.normal(0.0, 0.02, n)
+    aon = 0.9 + instance_effect + rng.normal(0.0, 0.02, n)
+    errors = [("loners", {"link_quality": 0.5}, i, lon[i]) for i in range(n)]
+    errors += [("all-or-none", {"link_quality": 0.5}, i, aon[i]) for i in range(n)]
+    rows, _, samples = _group(_synthetic_results(errors, axes=["link_quality"]),
+                              by=["link_quality"])
+    (cell,) = _communication(rows, ["link_quality"], samples)
+    ci = stats.ttest_rel(lon, aon).confidence_interval(0.95)
+    assert cell.benefit == pytest.approx(lon.mean() - aon.mean(), rel=1e-12)
+    assert cell.half_width == pytest.approx((ci.high - ci.low) / 2, rel=1e-9)
+    unpaired = math.hypot(*(stats.t.ppf(0.975, n - 1) * np.std(x, ddof=1) / math.sqrt(n)
+                            for x in (lon, aon)))
+    assert cell.half_width < unpaired / 5
+    assert cell.clear
+
+
+def test_pooled_axes_are_part_of_the_pairing_and_a_missing_mission_falls_back():
+
+
+    rng = np.random.default_rng(3)
+    n = 6
+    base = rng.normal(1.0, 0.3, (2, n))  # burst length 1 and 4, pooled when grouping by q
+    delta = rng.normal(0.1, 0.01, (2, n))
+    errors = []
+    for b, burst in enumerate((1, 4)):
+        for i in range(n):
+            errors.append(("loners", {"link_quality": 0.5, "burst_length": burst}, i, base[b, i]))
+            errors.append(("naive", {"link_quality": 0.5, "burst_length": burst}, i,
+                           base[b, i] - delta[b, i]))
+    res = _synthetic_results(errors, axes=["link_quality", "burst_length"])
+    rows, _, samples = _group(res, by=["link_quality"])
+    (cell,) = _communication(rows, ["link_quality"], samples)
+    ci = stats.ttest_rel(base.ravel(), (base - delta).ravel()).confidence_interval(0.95)
+    assert cell.half_width == pytest.approx((ci.high - ci.low) / 2, rel=1e-9)
+    # one Naïve mission left out: no one-to-one match, so the unpaired form
+    rows, _, samples = _group(res[:-1], by=["link_quality"])
+    (cell,) = _communication(rows, ["link_quality"], samples)
+    lon_row = next(w for w in rows if w["controller"] == "loners")
+    nai_row = next(w for w in rows if w["controller"] == "naive")
+    assert cell.half_width == pytest.approx(math.hypot(lon_row["ci95"], nai_row["ci95"]),
+                                            rel=1e-12)
+
+
+def test_equal_cost_differences_are_paired():
+
+
+    rng = np.random.default_rng(11)
+    n = 10
+    inst = rng.normal(0.0, 0.2, n)
+    e4 = 0.30 + inst + rng.normal(0.0, 0.01, n)
+    e8 = 0.27 + inst + rng.normal(0.0, 0.01, n)
+    errors = [("lower-bound", {"n_sites": 4, "r_phi_multipliers": [0.25] * 4,
+                               "fleet_cost": 8.0}, i, e4[i]) for i in range(n)]
+    errors += [("lower-bound", {"n_sites": 8, "r_phi_multipliers": [1.0] * 8,
+                                "fleet_cost": 8.0}, i, e8[i]) for i in range(n)]
+    by = ["n_sites", "r_phi_multipliers"]
+    rows, _, samples = _group(_synthetic_results(errors, axes=by), by=by)
+    (eq,) = _equal_cost(rows, by, samples)
+    (a, _, _, _), (b, _, _, _) = eq.fleets
+    ci = stats.ttest_rel(e4, e8).confidence_interval(0.95)
+    assert eq.difference_half_width(a, b) == pytest.approx((ci.high - ci.low) / 2, rel=1e-9)
+    assert eq.difference_half_width(b, a) == eq.difference_half_width(a, b)
