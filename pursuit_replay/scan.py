@@ -41,12 +41,14 @@ Nothing in a log is executed: messages and metadata are JSON, attachments are by
 
 from __future__ import annotations
 
+import gc
 import os
 import stat
 import struct
 import warnings
 import zlib
 from collections.abc import Collection, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,6 +71,7 @@ __all__ = [
     "scan_mcap",
     "read_log",
     "log_status",
+    "field_arrays_fast",
 ]
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -759,16 +762,10 @@ def read_log(
     lo, hi = None, None
     if messages and (partial or not sc.truncated):
         n_sites = config["n_sites"]
-        for t in topics:
-            if t not in by_topic:
-                if require and not sc.truncated:
-                    raise LogError(f"{src}: topic {t} is missing; the log has "
-                                   f"{', '.join(present) or 'no topic of the schema'}")
-                continue
-            times, payloads = sc.messages.get(by_topic[t], (np.empty(0, np.int64), []))
-            arr = schema.topic_arrays(t, times, payloads, n_sites=n_sites, source=src)
-            arrays[t] = arr
-            counts[t] = int(times.size)
+        with _gc_paused():
+            _decode_topics(src, sc, topics, by_topic, present, n_sites, require, arrays, counts)
+        for t in arrays:
+            times = arrays[t]["log_time_ns"]
             if times.size:
                 lo = int(times[0]) if lo is None else min(lo, int(times[0]))
                 hi = int(times[-1]) if hi is None else max(hi, int(times[-1]))
@@ -785,6 +782,121 @@ def read_log(
         arrays, version, tuple(sorted(foreign)), sc.attachments,
         (lo, hi) if lo is not None else (0, 0), counts,
     )
+
+
+@contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while a log's JSON becomes arrays.
+
+    Decoding a ``/field`` topic makes millions of floats inside thousands of lists; each
+    collection the allocations trigger walks every list built so far (about a sixth of the
+    decoding time, measured). Nothing built here is cyclic, so reference counting frees it all
+    the same; the collector is restored on any exit, as it was.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _decode_topics(src: str, sc: McapScan, topics: Sequence[str], by_topic: dict[str, int],
+                   present: tuple[str, ...], n_sites: int, require: bool,
+                   arrays: dict[str, dict[str, np.ndarray]], counts: dict[str, int]) -> None:
+    """Decode and check the messages of ``topics`` into ``arrays`` / ``counts``."""
+    for t in topics:
+        if t not in by_topic:
+            if require and not sc.truncated:
+                raise LogError(f"{src}: topic {t} is missing; the log has "
+                               f"{', '.join(present) or 'no topic of the schema'}")
+            continue
+        times, payloads = sc.messages.get(by_topic[t], (np.empty(0, np.int64), []))
+        arr = field_arrays_fast(times, payloads) if t == "/field" else None
+        if arr is None:  # any other topic, or a /field the fast path is not sure of
+            arr = schema.topic_arrays(t, times, payloads, n_sites=n_sites, source=src)
+        arrays[t] = arr
+        counts[t] = int(times.size)
+
+_FIELD_KEYS = frozenset({"step", "x", "y", "phi"})
+
+
+def field_arrays_fast(log_times: Any, payloads: Sequence[Any]) -> dict[str, np.ndarray] | None:
+    """The ``/field`` arrays of :func:`pursuit_replay.schema.topic_arrays`, or None when unsure.
+
+    A field snapshot is one JSON object holding ``ny × nx`` numbers; the general checker
+    (:func:`~pursuit_replay.schema.topic_arrays`) looks at the Python type of every one of them
+    after decoding. This path proves the same on the bytes instead, with ``memchr``-speed
+    searches, and returns exactly what the general checker returns, or None whenever a message is
+    not of the plain shape it can prove (the caller then runs the general checker, which names
+    the problem or accepts the message):
+
+    * each message decodes (orjson) to an object with exactly the keys ``step``, ``x``, ``y``,
+      ``phi``, and its bytes hold no more than those keys' 8 quotes (so no string value: every
+      string is a key), one ``{`` (no nested object), no ``r`` and no ``a`` (no ``true``, no
+      ``false``; none of the four keys has either letter). Every value is then a number, null
+      or an array of them;
+    * ``step`` an int ≥ 0, strictly increasing; the axes arrays of ints/floats (no null), equal
+      in every message; ``phi`` ny lists of nx values that numpy turns into a finite-or-NaN
+      ``(T, ny, nx)`` float array (null read as NaN, as the general checker does).
+    """
+    import orjson
+
+    m = len(payloads)
+    if m == 0:
+        return None
+    msgs = []
+    for p in payloads:
+        b = bytes(p)
+        try:
+            d = orjson.loads(b)
+        except orjson.JSONDecodeError:
+            return None
+        if type(d) is not dict or len(d) != 4 or d.keys() != _FIELD_KEYS:
+            return None
+        q = -1
+        for _ in range(9):  # a 9th quote: a string value (or an escaped quote in a key)
+            q = b.find(b'"', q + 1)
+            if q < 0:
+                break
+        if q >= 0 or b.find(b"{", b.find(b"{") + 1) >= 0 or b.find(b"r") >= 0 or b.find(b"a") >= 0:
+            return None
+        msgs.append(d)
+    steps = [d["step"] for d in msgs]
+    if set(map(type, steps)) != {int}:
+        return None
+    st = np.array(steps, dtype=np.int64)
+    if st.min() < 0 or (m > 1 and np.any(np.diff(st) <= 0)):
+        return None
+    out: dict[str, np.ndarray] = {"log_time_ns": np.asarray(log_times, dtype=np.int64), "step": st}
+    for name in ("x", "y"):
+        first = msgs[0][name]
+        if type(first) is not list or not first or not set(map(type, first)) <= {int, float}:
+            return None
+        if any(d[name] != first for d in msgs):
+            return None
+        a = np.array(first, dtype=np.float64)
+        if np.isinf(a).any():
+            return None
+        out[name] = a
+    nx, ny = out["x"].size, out["y"].size
+    values = [d["phi"] for d in msgs]
+    if set(map(type, values)) != {list} or set(map(len, values)) != {ny}:
+        return None
+    from itertools import chain
+
+    rows = list(chain.from_iterable(values))
+    if set(map(type, rows)) != {list} or set(map(len, rows)) != {nx}:
+        return None
+    try:
+        phi = np.array(values, dtype=np.float64)
+    except (ValueError, TypeError, OverflowError):
+        return None
+    if phi.shape != (m, ny, nx) or np.isinf(phi).any():
+        return None
+    out["phi"] = phi
+    return out
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,9 @@ for packets). It also derives what a picture needs and the log does not state:
 
 * the estimated FPs p̄_j + ḡn_j p̃ˆ_j;
 * the true front φ_o = Φ of each field snapshot (contourpy), in world coordinates;
-* the front's sector — the box the map opens on — from robust percentiles of the reference and
-  true FPs (where the front is: a vehicle that ran away does not zoom the view out to the basin);
+* the front's sector — the box the map opens on — holding every reference, true and estimated
+  FP and every vehicle of the whole mission with a margin (where the pursuit is, not the whole
+  basin nor the whole contour, which may run across the basin);
 * the time of each step: mission time ``step · dt_s · time_unit_s`` in seconds, and UTC where the
   configuration has a ``start_time`` (schema version 2).
 
@@ -119,44 +120,56 @@ def _aligned(ds: Any, steps: np.ndarray, names: tuple[str, ...], n: int,
     dtype = bool if isinstance(fill, bool) else float
     out = {k: np.full((steps.size, n), fill, dtype) for k in names}
     mask = np.zeros(steps.size, bool)
-    if ds is None or ds.sizes.get("time", 0) == 0:
+    if ds is None or ds["step"].size == 0:
         return out, mask
-    have = np.asarray(ds["step"].values, np.int64)
+    have = np.asarray(ds["step"], np.int64)
     _, i_s, i_d = np.intersect1d(steps, have, return_indices=True)
     for k in names:
-        out[k][i_s] = np.asarray(ds[k].values)[i_d]
+        out[k][i_s] = np.asarray(ds[k])[i_d]
     mask[i_s] = True
     return out, mask
 
 
 def front_contours(x: np.ndarray, y: np.ndarray, phi: np.ndarray, level: float
                    ) -> tuple[tuple[np.ndarray, ...], ...]:
-    """The level-Φ lines of each snapshot ``phi[k]`` (contourpy; NaN cells masked)."""
+    """The level-Φ lines of each snapshot ``phi[k]`` (contourpy's serial algorithm, as
+    ``contourpy.contour_generator`` makes it by default; NaN cells masked).
+
+    The generator class is built directly with the grid's coordinates made once, since
+    :func:`contourpy.contour_generator` would rebuild them and mask every frame again (two
+    thirds of the time of 176 frames of 64 × 128).
+    """
     import contourpy
 
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if phi.shape[0] == 0:
+        return ()
+    if x.ndim != 1 or y.ndim != 1 or phi.shape[1:] != (y.size, x.size):
+        raise ValueError(f"phi has shape {phi.shape}; expected (F, {y.size}, {x.size})")
+    xx, yy = np.meshgrid(x, y)
+    options = dict(corner_mask=True, line_type=contourpy.LineType.Separate,
+                   fill_type=contourpy.FillType.OuterOffset, quad_as_tri=False,
+                   z_interp=contourpy.ZInterp.Linear, x_chunk_size=0, y_chunk_size=0)
     out = []
-    for frame in phi:
+    for frame in np.asarray(phi, np.float64):
         finite = np.isfinite(frame)
-        z = frame if finite.all() else np.ma.array(frame, mask=~finite)
-        gen = contourpy.contour_generator(x, y, z, line_type=contourpy.LineType.Separate)
+        mask = None if finite.all() else ~finite
+        gen = contourpy.SerialContourGenerator(xx, yy, frame, mask, **options)
         out.append(tuple(np.asarray(ln, float) for ln in gen.lines(level) if len(ln) > 1))
     return tuple(out)
 
 
-def sector_bounds(*clouds: np.ndarray, pad: float = 0.15, lo: float = 0.25, hi: float = 99.75
-                  ) -> tuple[float, float, float, float]:
-    """``(xmin, xmax, ymin, ymax)`` holding the central ``lo``–``hi`` percentiles of the points
-    in ``clouds`` (each (..., 2)), padded by ``pad`` of the larger side on every side."""
+def sector_bounds(*clouds: np.ndarray, pad: float = 0.15) -> tuple[float, float, float, float]:
+    """``(xmin, xmax, ymin, ymax)`` holding every finite point of ``clouds`` (each (..., 2)),
+    padded by ``pad`` of the larger side on every side."""
     pts = np.concatenate([np.asarray(c, float).reshape(-1, 2) for c in clouds])
     pts = pts[np.isfinite(pts).all(axis=1)]
     if pts.size == 0:
         return (-1.0, 1.0, -1.0, 1.0)
-    (x0, y0), (x1, y1) = np.percentile(pts, lo, axis=0), np.percentile(pts, hi, axis=0)
+    (x0, y0), (x1, y1) = pts.min(axis=0), pts.max(axis=0)
     side = max(x1 - x0, y1 - y0, 1e-9)
     m = pad * side
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    hx, hy = (x1 - x0) / 2 + m, (y1 - y0) / 2 + m
-    return (float(cx - hx), float(cx + hx), float(cy - hy), float(cy + hy))
+    return (float(x0 - m), float(x1 + m), float(y0 - m), float(y1 + m))
 
 
 def read_scene(log_path: str | os.PathLike[str]) -> Scene:
@@ -173,22 +186,23 @@ def read_scene(log_path: str | os.PathLike[str]) -> Scene:
     path = Path(log_path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a truncated log warns; the scene says so itself
-        log = open_log(path)
-    def topic(name: str) -> Any:  # decoded only when asked for (open_log caches it)
-        return log[name] if name in log.topics else None
+        log = open_log(path)  # every topic decoded and checked, the model attachment too
+
+    def topic(name: str) -> dict[str, np.ndarray] | None:  # the checked arrays, no xarray
+        return log._arrays.get(name) if name in log.topics else None
 
     ref = topic("/frontal_points/reference")
-    if ref is None or ref.sizes.get("time", 0) == 0:
+    if ref is None or ref["step"].size == 0:
         raise LogError(f"{path}: no /frontal_points/reference messages; nothing to draw a map from")
     cfg = dict(log.config)
     try:
         n = int(log.n_sites)
     except (TypeError, ValueError):
         n = int(ref["p_bar_x"].shape[1])
-    steps = np.asarray(ref["step"].values, np.int64)
+    steps = np.asarray(ref["step"], np.int64)
     order = np.argsort(steps, kind="stable")
     steps = steps[order]
-    r = {k: np.asarray(ref[k].values, float)[order] for k in ("p_bar_x", "p_bar_y", "g_n_x", "g_n_y", "level")}
+    r = {k: np.asarray(ref[k], float)[order] for k in ("p_bar_x", "p_bar_y", "g_n_x", "g_n_y", "level")}
     p_bar = np.stack([r["p_bar_x"], r["p_bar_y"]], -1)
     g_n = np.stack([r["g_n_x"], r["g_n_y"]], -1)
     tr, has_truth = _aligned(topic("/frontal_points/truth"), steps, ("p_tilde", "x", "y"), n)
@@ -213,18 +227,18 @@ def read_scene(log_path: str | os.PathLike[str]) -> Scene:
 
     field = None
     fd = topic("/field")
-    if fd is not None and fd.sizes.get("time", 0):
-        fsteps = np.asarray(fd["step"].values, np.int64)
+    if fd is not None and fd["step"].size:
+        fsteps = np.asarray(fd["step"], np.int64)
         keep = np.isin(fsteps, steps)
-        phi = np.asarray(fd["phi"].values, float)[keep]
+        x, y = np.asarray(fd["x"], float), np.asarray(fd["y"], float)
+        phi = np.asarray(fd["phi"], float).reshape(fsteps.size, y.size, x.size)[keep]
         rows = np.searchsorted(steps, fsteps[keep])
-        x, y = np.asarray(fd["x"].values, float), np.asarray(fd["y"].values, float)
         lv = r["level"][np.isfinite(r["level"])]
         level = float(np.mean(lv)) if lv.size else float(cfg.get("level", 0.0) or 0.0)
         field = Field(x, y, phi, rows, front_contours(x, y, phi, level), level)
 
-    # the front's sector: where the front is (p̄ and the true FPs), not where a vehicle ran off to
-    sector = sector_bounds(p_bar, p_true) if np.isfinite(p_true).any() else sector_bounds(p_bar, q)
+    # the front's sector: every FP (reference, true, estimated) and vehicle of the mission
+    sector = sector_bounds(p_bar, p_true, p_est, q)
     status = "truncated" if log.truncated else str(log.status)
     return Scene(
         path=path, config=cfg, status=status, error=log.error, truncated=bool(log.truncated),

@@ -367,13 +367,15 @@ def test_blueprint_frames_the_sector_and_real_time(front):
     from pursuit_replay.scene import read_scene
     sc = read_scene(log)
     x0, x1, y0, y1 = sc.sector
-    # the sector holds the p̄ and true FPs
-    for pts in (sc.p_bar, sc.p_true):
-        p = pts.reshape(-1, 2)
-        assert ((p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)).mean() > 0.97
-    # the front's sector, from the FPs alone: a vehicle sent 10 basins away would not widen it
-    from pursuit_replay.scene import sector_bounds
-    assert sc.sector == sector_bounds(sc.p_bar, sc.p_true)
+    # every reference, true and estimated FP and every vehicle of the whole mission is inside,
+    # with a margin of at least 10 % of the larger side on every side
+    pts = np.concatenate([a.reshape(-1, 2) for a in (sc.p_bar, sc.p_true, sc.p_est, sc.q)])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    m = 0.1 * max(np.ptp(pts[:, 0]), np.ptp(pts[:, 1]))
+    assert pts[:, 0].min() - x0 >= m and x1 - pts[:, 0].max() >= m
+    assert pts[:, 1].min() - y0 >= m and y1 - pts[:, 1].max() >= m
+    # the front's sector, not the basin: across the front it is narrower than the field's grid
+    assert y1 - y0 < 0.9 * np.ptp(sc.field.y)
     # real time since the start: 3 h steps, utc from the start time
     steps, _ = column(out, f"{WORLD}/vehicles", "Points2D:positions")
     b = batches(out, f"{WORLD}/vehicles")[0]
@@ -425,14 +427,39 @@ def test_unreadable_log_bad_arguments_and_cli(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.rrd"]  # no temporary files left
 
 
-def test_sector_ignores_a_runaway_and_pads():
+def test_sector_holds_every_point_and_pads():
     from pursuit_replay.scene import sector_bounds
 
     rng = np.random.default_rng(3)
     front = np.stack([rng.uniform(100, 300, 4000), rng.uniform(900, 1000, 4000)], -1)
-    runaway = np.array([[5000.0, -4000.0]] * 5)  # 5 of 4005 points far away
-    x0, x1, y0, y1 = sector_bounds(front, runaway)
-    assert x1 < 400 and y0 > 800  # the runaway is left out
-    # padded by 15 % of the larger side beyond the central 99.5 %
-    side = 200 * 0.995
-    assert x0 == pytest.approx(100 - 0.15 * side, abs=2) and x1 == pytest.approx(300 + 0.15 * side, abs=2)
+    far = np.array([[350.0, 850.0], [np.nan, 1e9]])  # one excursion; a NaN row is no point
+    x0, x1, y0, y1 = sector_bounds(front, far)
+    # every finite point inside, padded by 15 % of the larger side (x: 100 … 350 → 250)
+    lo, hi = front.min(0), np.maximum(front.max(0), far[0])
+    lo = np.minimum(lo, far[0])
+    side = max(hi - lo)
+    assert (x0, x1, y0, y1) == pytest.approx((lo[0] - 0.15 * side, hi[0] + 0.15 * side,
+                                              lo[1] - 0.15 * side, hi[1] + 0.15 * side))
+    assert sector_bounds(np.full((3, 2), np.nan)) == (-1.0, 1.0, -1.0, 1.0)
+
+
+def test_front_contours_equal_contourpys_default_generator():
+    """The direct serial generator gives contourpy.contour_generator's lines, NaN cells too."""
+    import contourpy
+
+    from pursuit_replay.scene import front_contours
+
+    rng = np.random.default_rng(11)
+    x, y = np.linspace(0, 2, 37), np.linspace(-1, 1, 23)
+    phi = np.sin(3 * x)[None, None, :] + y[None, :, None] + 0.3 * rng.standard_normal((4, 23, 37))
+    phi[1, 5:9, 10:14] = np.nan
+    phi[2, :, 0] = np.nan
+    got = front_contours(x, y, phi, 0.1)
+    assert len(got) == 4 and all(len(lines) > 0 for lines in got)
+    for k in range(4):
+        z = np.ma.masked_invalid(phi[k])
+        want = [ln for ln in contourpy.contour_generator(x, y, z, line_type="Separate").lines(0.1)
+                if len(ln) > 1]
+        assert len(got[k]) == len(want)
+        for a, b in zip(got[k], want):
+            np.testing.assert_array_equal(a, b)

@@ -272,3 +272,102 @@ def test_random_corruption_is_a_log_error_or_a_good_read(profile, tmp_path):
             else:
                 outcomes["read"] += 1
     assert outcomes["LogError"] > 100  # the damage was real
+
+
+# ---- the fast /field path: what the general checker says, or "not sure" -------------------------
+def _field_payloads(n: int = 3, ny: int = 3, nx: int = 4, seed: int = 0) -> list[bytes]:
+    rng = np.random.default_rng(seed)
+    x, y = np.linspace(0, 1.5, nx).tolist(), np.linspace(-1, 1, ny).tolist()
+    return [json.dumps({"step": 2 * k, "x": x, "y": y, "phi": rng.standard_normal((ny, nx)).tolist()},
+                       separators=(",", ":")).encode() for k in range(n)]
+
+
+def _both(payloads: list[bytes]):
+    """(general checker's arrays or None if it refused, fast path's arrays or None)."""
+    from pursuit_replay.scan import field_arrays_fast
+
+    times = np.arange(len(payloads), dtype=np.int64) * 10
+    views = [memoryview(p) for p in payloads]  # as the scan hands them over
+    try:
+        slow = schema.topic_arrays("/field", times, views, n_sites=1)
+    except LogError:
+        slow = None
+    return slow, field_arrays_fast(times, views)
+
+
+def _agree(payloads: list[bytes]) -> bool:
+    """The fast path returns the general checker's arrays exactly, or None; never accepts what the
+    general checker refuses. True when the fast path answered."""
+    slow, fast = _both(payloads)
+    if fast is None:
+        return False
+    assert slow is not None, "the fast path accepted a /field the contract refuses"
+    assert fast.keys() == slow.keys()
+    for k in slow:
+        assert fast[k].dtype == slow[k].dtype and fast[k].shape == slow[k].shape, k
+        np.testing.assert_array_equal(fast[k], slow[k])
+    return True
+
+
+@pytest.mark.parametrize("edit, answers", [
+    (lambda p: p, True),
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[[null,', 1).replace(b"]],", b"]],", 1), None),
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[[null,').replace(b"],[", b"],[", 1), None),
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[[7,'), None),          # a row one value too long
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[[true,'), False),
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[["1",'), False),
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[[{},'), False),
+    (lambda p: p.replace(b'"phi":[[', b'"phi":[[[1],'), False),
+    (lambda p: p.replace(b'"x":[', b'"x":[null,'), False),
+    (lambda p: p.replace(b'"x":[', b'"x":[1e999,'), False),
+    (lambda p: p.replace(b'"step":', b'"step":-'), False),
+    (lambda p: p.replace(b'"step":', b'"step":1.5,"s":'), False),
+    (lambda p: p.replace(b'"step":', b'"extra":1,"step":'), False),
+    (lambda p: p.replace(b'"phi"', b'"\\u0070hi"'), True),  # the same key, escaped
+    (lambda p: p.replace(b",", b" , ").replace(b":", b" : "), True),
+    (lambda p: p.replace(b'{"step":', b'{"step":0,"step":'), False),
+])
+def test_fast_field_path_agrees_with_the_general_checker(edit, answers):
+    """Each edit of every message: where the general checker refuses, the fast path says "not
+    sure"; where it answers, it answers the same arrays. ``answers``: whether the fast path must
+    answer (True), must not (False), or either (None, shape-dependent edits)."""
+    payloads = [edit(p) for p in _field_payloads()]
+    got = _agree(payloads)
+    if answers is not None:
+        assert got is answers
+
+
+def test_fast_field_path_nulls_integers_and_one_changed_message():
+    base = _field_payloads(ny=2, nx=3)
+    with_nulls = [p.replace(b'"phi":[[', b'"phi":[[null,').replace(b"],[", b"],[0,") for p in
+                  [json.dumps({"step": k, "x": [0, 1, 2, 3], "y": [0, 1],
+                               "phi": [[1, 2, 3], [4.5, 5, 6]]}, separators=(",", ":")).encode()
+                   for k in range(3)]]
+    assert _agree(with_nulls)  # null read as NaN, integers as floats, as the general checker does
+    slow, _ = _both(with_nulls)
+    assert np.isnan(slow["phi"][:, 0, 0]).all() and slow["phi"][0, 1, 0] == 0.0
+    for bad in (b"true", b'"s"', b"[]", b"{}"):  # only the last message broken
+        payloads = base[:-1] + [base[-1].replace(b'"phi":[[', b'"phi":[[' + bad + b",", 1)]
+        slow, fast = _both(payloads)
+        assert slow is None and fast is None
+    moved = base[:-1] + [base[-1].replace(b'"x":[0.0', b'"x":[0.25')]
+    assert _both(moved) == (None, None)
+    assert _both([])[1] is None
+
+
+def test_fast_field_path_random_byte_edits():
+    """Random one-byte edits with JSON-significant characters: never a disagreement (fixed seed;
+    each of 3,000 edits is checked exactly, no statistics)."""
+    rng = np.random.default_rng(2024)
+    base = _field_payloads(n=2, ny=2, nx=3, seed=1)
+    alphabet = b'0123456789-+.eE,[]{}":ntrueflsa \\'
+    answered = 0
+    for _ in range(3000):
+        k = int(rng.integers(len(base)))
+        p = bytearray(base[k])
+        for _ in range(int(rng.integers(1, 3))):
+            p[int(rng.integers(len(p)))] = alphabet[int(rng.integers(len(alphabet)))]
+        payloads = list(base)
+        payloads[k] = bytes(p)
+        answered += _agree(payloads)
+    assert answered > 100  # many edits keep a valid field (digits for digits): the path is used
