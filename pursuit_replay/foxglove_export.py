@@ -44,6 +44,7 @@ import numpy as np
 import orjson
 
 from .errors import PursuitError
+from . import foxglove_wire as W
 from .rerun_export import FATE_COLORS, SITE_PALETTE, write_output
 from .scene import Scene, read_scene
 
@@ -99,17 +100,112 @@ def _stamp_ns(scene: Scene) -> np.ndarray:
     return np.round(scene.time_s * 1e9).astype(np.int64)
 
 
-def _messages(scene: Scene, *, trail: int = 20) -> Iterator[tuple[str, Any, int]]:
-    """``(topic, message, log_time_ns)`` of the whole mission, in time order."""
-    import foxglove.messages as fm
-
-    n = scene.n_sites
+def _scene_updates(scene: Scene, *, trail: int = 20) -> list[bytes]:
+    """The ``foxglove.SceneUpdate`` of each step, encoded (:mod:`pursuit_replay.foxglove_wire`):
+    every point of the mission's lines and spheres encoded in one numpy pass per kind, each
+    line a slice of it."""
+    n, T = scene.n_sites, scene.n_steps
     stamps = _stamp_ns(scene)
     x0, x1, y0, y1 = scene.sector
     side = max(x1 - x0, y1 - y0)
     r_vehicle, r_fp, r_ref = 0.018 * side, 0.013 * side, 0.008 * side
     thin, thick = 0.002 * side, 0.004 * side
     L = scene.c2_half_length()
+
+    def color(rgb: Any, a: float = 1.0) -> bytes:
+        return W.color(rgb[0] / 255, rgb[1] / 255, rgb[2] / 255, a)
+
+    def with_z(xy: np.ndarray, z: float) -> np.ndarray:
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        return np.column_stack([xy, np.full(len(xy), z)])
+
+    def grouped(key: int, xy: np.ndarray, z: float, sizes: np.ndarray) -> list[bytes]:
+        """The encoded finite points of consecutive groups of ``sizes`` points."""
+        flat, off, kept = W.encode_points(key, with_z(xy, z))
+        cut = off[np.searchsorted(kept, np.concatenate([[0], np.cumsum(sizes)]))].tolist()
+        return [flat[a:b] for a, b in zip(cut[:-1], cut[1:])]
+
+    fate_colors = [color(c[:3]) for c in FATE_COLORS]
+    site_colors = [color(c, 0.85) for c in SITE_PALETTE[np.arange(n) % len(SITE_PALETTE)]]
+    white, gold, grey = color((255, 255, 255)), color((240, 180, 0)), color((70, 70, 70))
+    front_c, black = color((20, 20, 90)), color((0, 0, 0))
+    c2_c, ref_c = color((110, 110, 110), 0.7), color((90, 90, 90), 0.8)
+
+    def by_step(fields: list[bytes], kept: np.ndarray) -> list[bytes]:
+        """Each step's per-site fields joined (rows t·N … t·N + N − 1, the finite ones)."""
+        cut = np.searchsorted(kept, np.arange(T + 1) * n).tolist()
+        return [b"".join(fields[cut[t]:cut[t + 1]]) for t in range(T)]
+
+    def sphere_steps(xy: np.ndarray, z: float, size: float, colors: list[bytes],
+                     index: np.ndarray | None = None) -> list[bytes]:
+        flat, off, kept = W.encode_points(W.POSITION_KEY, with_z(xy, z))
+        idx = np.zeros(kept.size, np.int64) if index is None else np.asarray(index).reshape(-1)[kept]
+        return by_step(W.sphere_fields(flat, off, W.vector3(size, size, size), colors, idx), kept)
+
+    # every point of the mission, encoded once
+    seg = np.stack([scene.p_bar - L * scene.g_n, scene.p_bar + L * scene.g_n], 2)  # (T, N, 2, 2)
+    c2_pts = grouped(W.POINTS_KEY, seg, 0.02, np.full(T, 2 * n))
+    ref_line = grouped(W.POINTS_KEY, scene.p_bar, 0.03, np.full(T, n))
+    ref_sph = sphere_steps(scene.p_bar, 0.03, r_ref, [grey])
+    true_sph = sphere_steps(scene.p_true, 0.05, r_fp, [white])
+    est_sph = sphere_steps(scene.p_est, 0.06, r_fp * 0.8, [gold])
+    fate = scene.lost_sensor.astype(np.int64) + 2 * scene.lost_command.astype(np.int64)
+    veh_sph = sphere_steps(scene.q, 0.08, r_vehicle, fate_colors, fate)
+    flat, off, kept = W.encode_points(W.POSITION_KEY, with_z(scene.q + r_vehicle, 0.1))
+    labels = by_step(W.text_fields(flat, off, [str(j) for j in range(n)], kept % n,
+                                   billboard=True, font_size=14.0, scale_invariant=True,
+                                   color_body=black), kept)
+    fld = scene.field
+    field_at = {} if fld is None else {int(r): k for k, r in enumerate(fld.rows)}
+    front_lines: list[list[bytes]] = []
+    if fld is not None:
+        lines = [ln for frame in fld.contours for ln in frame]
+        sizes = np.array([len(ln) for ln in lines], np.int64)
+        pts = grouped(W.POINTS_KEY, np.concatenate(lines) if lines else np.empty((0, 2)), 0.01, sizes)
+        k = 0
+        for frame in fld.contours:
+            front_lines.append(pts[k:k + len(frame)])
+            k += len(frame)
+    vrows = np.flatnonzero(scene.has_vehicles)
+    k = np.searchsorted(vrows, np.arange(T))  # a step's place among the steps with vehicles
+    lo, hi = np.maximum(0, k - trail + 1), k + 1  # its trail: these steps with vehicles
+    trails = []  # per site, per step: the encoded finite points of its trail
+    for j in range(n):
+        flat, off, kept = W.encode_points(W.POINTS_KEY, with_z(scene.q[vrows, j], 0.04))
+        a, b = off[np.searchsorted(kept, lo)].tolist(), off[np.searchsorted(kept, hi)].tolist()
+        trails.append([flat[i:e] for i, e in zip(a, b)])
+
+    out = []
+    for t in range(T):
+        ts = W.timestamp(int(stamps[t]))
+        ents = []
+        if t in field_at:
+            ents.append(W.entity(ts, FRAME, "front", lines=[
+                W.line(p, thickness=thick, color_body=front_c) for p in front_lines[field_at[t]]]))
+        ents.append(W.entity(ts, FRAME, "c2", lines=[
+            W.line(c2_pts[t], kind=W.LINE_LIST, thickness=thin, color_body=c2_c)]))
+        ents.append(W.entity(ts, FRAME, "reference", sphere_fields=ref_sph[t],
+                             lines=[W.line(ref_line[t], thickness=thin, color_body=ref_c)]))
+        if scene.has_truth[t]:
+            ents.append(W.entity(ts, FRAME, "fp_true", sphere_fields=true_sph[t]))
+        if scene.has_estimate[t]:
+            ents.append(W.entity(ts, FRAME, "fp_estimate", sphere_fields=est_sph[t]))
+        if scene.has_vehicles[t]:
+            ents.append(W.entity(ts, FRAME, "vehicles", sphere_fields=veh_sph[t], text_fields=labels[t]))
+            ents.append(W.entity(ts, FRAME, "trails", lines=[
+                W.line(trails[j][t], thickness=thin, color_body=site_colors[j]) for j in range(n)]))
+        out.append(W.scene_update(ents))
+    return out
+
+
+def _messages(scene: Scene, *, trail: int = 20) -> Iterator[tuple[str, Any, int]]:
+    """``(topic, message, log_time_ns)`` of the whole mission, in time order: ``/scene`` as
+    encoded ``foxglove.SceneUpdate`` bytes, the rest as foxglove-sdk messages or JSON bytes."""
+    import foxglove.messages as fm
+
+    n = scene.n_sites
+    stamps = _stamp_ns(scene)
+    updates = _scene_updates(scene, trail=trail)
 
     def color(rgb: Any, a: float = 1.0) -> Any:
         return fm.Color(r=rgb[0] / 255, g=rgb[1] / 255, b=rgb[2] / 255, a=a)
@@ -118,26 +214,8 @@ def _messages(scene: Scene, *, trail: int = 20) -> Iterator[tuple[str, Any, int]
         return fm.Pose(position=fm.Vector3(x=float(x), y=float(y), z=float(z)),
                        orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
 
-    Point3 = fm.Point3
-
-    def finite(points: np.ndarray) -> list[list[float]]:
-        pts = np.asarray(points, float).reshape(-1, 2)
-        return pts[np.isfinite(pts).all(axis=1)].tolist()
-
-    def spheres(points: np.ndarray, size: float, colors: list[Any], z: float) -> list[Any]:
-        ok = np.isfinite(points).all(axis=1)
-        sz = fm.Vector3(x=size, y=size, z=size)
-        return [fm.SpherePrimitive(pose=pose(p[0], p[1], z), size=sz, color=c)
-                for p, c, good in zip(points.tolist(), colors, ok.tolist()) if good]
-
-    def pts3(points: np.ndarray, z: float) -> list[Any]:
-        return [Point3(x=x, y=y, z=z) for x, y in finite(points)]
-
     fate_colors = [color(c[:3]) for c in FATE_COLORS]
-    site_colors = [color(c, 0.85) for c in SITE_PALETTE[np.arange(n) % 10]]
-    white, gold, grey = color((255, 255, 255)), color((240, 180, 0)), color((70, 70, 70))
-    front_c, black = color((20, 20, 90)), color((0, 0, 0))
-    strip, segs = fm.LinePrimitiveLineType.LineStrip, fm.LinePrimitiveLineType.LineList
+    white = color((255, 255, 255))
     geo = _geo_origin(scene.config)
     fld = scene.field
     field_at = {} if fld is None else {int(r): k for k, r in enumerate(fld.rows)}
@@ -145,43 +223,10 @@ def _messages(scene: Scene, *, trail: int = 20) -> Iterator[tuple[str, Any, int]
         dx, dy = fld.cell
         grid_fields = [fm.PackedElementField(name="phi", offset=0, type=fm.PackedElementFieldNumericType.Float32)]
         phi32 = fld.phi.astype(np.float32)
-    vrows = np.flatnonzero(scene.has_vehicles)
     for t in range(scene.n_steps):
         ns = int(stamps[t])
         ts = fm.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
-        ents = []
-
-        def entity(eid: str, **prims: Any) -> None:
-            ents.append(fm.SceneEntity(timestamp=ts, frame_id=FRAME, id=eid, **prims))
-
-        if t in field_at:
-            lines = fld.contours[field_at[t]]
-            entity("front", lines=[fm.LinePrimitive(type=strip, thickness=thick, color=front_c,
-                                                    points=pts3(ln, 0.01)) for ln in lines])
-        seg = np.stack([scene.p_bar[t] - L * scene.g_n[t], scene.p_bar[t] + L * scene.g_n[t]], 1)
-        entity("c2", lines=[fm.LinePrimitive(type=segs, thickness=thin, color=color((110, 110, 110), 0.7),
-                                             points=pts3(seg, 0.02))])
-        entity("reference", spheres=spheres(scene.p_bar[t], r_ref, [grey] * n, 0.03),
-               lines=[fm.LinePrimitive(type=strip, thickness=thin, color=color((90, 90, 90), 0.8),
-                                       points=pts3(scene.p_bar[t], 0.03))])
-        if scene.has_truth[t]:
-            entity("fp_true", spheres=spheres(scene.p_true[t], r_fp, [white] * n, 0.05))
-        if scene.has_estimate[t]:
-            entity("fp_estimate", spheres=spheres(scene.p_est[t], r_fp * 0.8, [gold] * n, 0.06))
-        if scene.has_vehicles[t]:
-            fate = scene.lost_sensor[t].astype(int) + 2 * scene.lost_command[t].astype(int)
-            q = scene.q[t]
-            entity("vehicles", spheres=spheres(q, r_vehicle, [fate_colors[f] for f in fate], 0.08),
-                   texts=[fm.TextPrimitive(pose=pose(p[0] + r_vehicle, p[1] + r_vehicle, 0.1), billboard=True,
-                                           font_size=14.0, scale_invariant=True, color=black,
-                                           text=str(j)) for j, p in enumerate(q.tolist())
-                          if math.isfinite(p[0]) and math.isfinite(p[1])])
-            k = int(np.searchsorted(vrows, t))
-            back = vrows[max(0, k - trail + 1): k + 1]
-            entity("trails", lines=[fm.LinePrimitive(type=strip, thickness=thin, color=site_colors[j],
-                                                     points=pts3(scene.q[back, j], 0.04))
-                                    for j in range(n)])
-        yield "/scene", fm.SceneUpdate(entities=ents), ns
+        yield "/scene", updates[t], ns
         if t in field_at:
             k = field_at[t]
             yield "/field", fm.Grid(timestamp=ts, frame_id=FRAME, pose=pose(fld.x[0] - dx / 2, fld.y[0] - dy / 2),
@@ -240,10 +285,13 @@ _SERIES_SCHEMA = {
 
 def _channels(scene: Scene, context: Any) -> dict[str, Any]:
     import foxglove
-    from foxglove.channels import GridChannel, LocationFixChannel, LogChannel, SceneUpdateChannel
+    from foxglove.channels import GridChannel, LocationFixChannel, LogChannel
 
-    ch: dict[str, Any] = {
-        "/scene": SceneUpdateChannel("/scene", context=context),
+    import foxglove.messages as fm
+
+    ch: dict[str, Any] = {  # /scene: encoded here, with Foxglove's own SceneUpdate schema
+        "/scene": foxglove.Channel("/scene", schema=fm.SceneUpdate.get_schema(),
+                                   message_encoding="protobuf", context=context),
         "/series": foxglove.Channel("/series", schema=_SERIES_SCHEMA, message_encoding="json",
                                     context=context),
         "/events": LogChannel("/events", context=context),
@@ -331,7 +379,11 @@ def export_foxglove(log_path: str | os.PathLike[str], out_path: str | os.PathLik
     scene = read_scene(log_path)
     buf = io.BytesIO()  # the SDK writes into memory; this module writes the file (clean failures)
     ctx = foxglove.Context()
-    writer = foxglove.open_mcap(buf, context=ctx)
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+    # lz4 chunks: a fifth larger than zstd's, written about four times faster (measured)
+    writer = foxglove.open_mcap(buf, context=ctx,
+                                writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4))
     try:
         ch = _channels(scene, ctx)
         writer.write_metadata("mission", {k: json.dumps(v) for k, v in scene.config.items()})

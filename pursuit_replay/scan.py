@@ -72,6 +72,8 @@ __all__ = [
     "read_log",
     "log_status",
     "field_arrays_fast",
+    "PREFETCH_MIN_BYTES",
+    "PREFETCH_MAX_BYTES",
 ]
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -315,6 +317,8 @@ class _Walker:
         self.profile = ""
         self.library = ""
         self._zstd: Any = None
+        #: chunk record offset -> its records decompressed ahead (:func:`_prefetch_zstd`)
+        self.prefetched: dict[int, bytes] = {}
 
     # -- definitions --------------------------------------------------------------------------
     def definition(self, buf: Any, op: int, body: int, end: int) -> None:
@@ -487,7 +491,10 @@ class _Walker:
                 "uncompressed bytes in all (ScanLimits.max_decompressed_bytes)"
             )
         records = memoryview(buf)[q : q + rlen]
-        if compression == b"zstd":
+        data = self.prefetched.pop(start, None)  # checked below like any other
+        if data is not None:
+            pass
+        elif compression == b"zstd":
             zstd = self._zstd
             if zstd is None:
                 import zstandard
@@ -544,6 +551,81 @@ except ImportError:  # pragma: no cover - zstandard is a dependency
         raise LogError("a chunk is zstd-compressed; install the zstandard package to read it")
 
 
+#: decompress a file's zstd chunks on several threads when they declare at least this much in all
+PREFETCH_MIN_BYTES = 8 << 20
+#: and at most this much (the chunks are then held at once, not one after another)
+PREFETCH_MAX_BYTES = 512 << 20
+
+
+def _prefetch_zstd(buf: bytes, limits: ScanLimits) -> dict[int, bytes]:
+    """Decompress the top-level zstd chunks of ``buf`` ahead, on up to 4 threads (zstd releases
+    the GIL): ``{chunk record offset: records}``.
+
+    Only an optimisation: it reads the record framing without judging it and stops at the first
+    thing it does not expect (a cut, a footer, a chunk whose frame does not declare the chunk's
+    size, a chunk above the caps); a chunk that fails to decompress is left out. The walk then
+    uses a prefetched chunk only where it reaches that very record, after the same size, cap
+    and CRC checks as any chunk, and decompresses everything else itself (naming any problem).
+    Small files (< :data:`PREFETCH_MIN_BYTES` declared) and one-core machines do not use it.
+    """
+    threads = min(4, os.cpu_count() or 1)
+    if threads < 2:
+        return {}
+    try:
+        import zstandard
+    except ImportError:  # pragma: no cover - zstandard is a dependency
+        return {}
+    jobs: list[tuple[int, Any, int]] = []
+    total = 0
+    off, end = len(MAGIC), len(buf)
+    try:
+        while off + 9 <= end:
+            op, length = _REC.unpack_from(buf, off)
+            body, nxt = off + 9, off + 9 + length
+            if nxt > end or op == _OP_FOOTER or op == _OP_DATA_END:
+                break
+            if op == _OP_CHUNK:
+                _t0, _t1, usize, _crc = _CHUNK_HEAD.unpack_from(buf, body)
+                q = body + _CHUNK_HEAD.size
+                (n,) = _U32.unpack_from(buf, q)
+                q += 4
+                compression = buf[q : q + n]
+                q += n
+                (rlen,) = _U64.unpack_from(buf, q)
+                q += 8
+                if q + rlen > nxt or usize > limits.max_chunk_bytes:
+                    break
+                if compression == b"zstd":
+                    records = memoryview(buf)[q : q + rlen]
+                    if zstd_frame_size(records) != usize:
+                        break
+                    total += usize
+                    if total > min(limits.max_decompressed_bytes, PREFETCH_MAX_BYTES):
+                        return {}
+                    jobs.append((off, records, usize))
+            off = nxt
+    except (struct.error, zstd_error, ValueError, LogError):
+        pass
+    if total < PREFETCH_MIN_BYTES or len(jobs) < 2:
+        return {}
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    local = threading.local()
+
+    def one(job: tuple[int, Any, int]) -> tuple[int, bytes | None]:
+        z = getattr(local, "z", None)
+        if z is None:
+            z = local.z = zstandard.ZstdDecompressor()
+        try:
+            return job[0], z.decompress(job[1])
+        except zstd_error:
+            return job[0], None
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        return {k: v for k, v in pool.map(one, jobs) if v is not None}
+
+
 def scan_mcap(
     path: str | os.PathLike[str],
     *,
@@ -580,6 +662,7 @@ def scan_mcap(
         raise LogError(f"{p}: not an MCAP file ({what})")
     whole = _ends_with_footer(buf)
     w = _Walker(p, buf, topics, limits)
+    w.prefetched = _prefetch_zstd(buf, limits)
     truncated = False
     try:
         w.records(buf, len(MAGIC), len(buf))
