@@ -72,11 +72,12 @@ WORLD = "/map/world"
 #: vehicle colour by packet fate: delivered, sensor lost, command lost, both lost (RGBA)
 FATE_COLORS = np.array([(31, 119, 180, 255), (255, 140, 0, 255), (214, 39, 40, 255),
                         (148, 60, 200, 255)], dtype=np.uint8)
-#: one colour per site (matplotlib's tab10 without its blue, orange, red and purple, which mark
-#: packet fates, then those)
+#: one colour per site, none near a packet-fate colour nor another site's (CIE76 ΔE ≥ 25 in
+#: CIELAB; ``tests/test_rerun_export.py`` checks it): tab10's green, brown, pink, olive and cyan,
+#: then navy, magenta, lime, dark olive and light brown
 SITE_PALETTE = np.array(
-    [(44, 160, 44), (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34),
-     (23, 190, 207), (31, 119, 180), (255, 127, 14), (214, 39, 40), (148, 103, 189)],
+    [(44, 160, 44), (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207),
+     (0, 0, 128), (200, 0, 150), (120, 220, 0), (110, 110, 0), (196, 156, 148)],
     dtype=np.uint8,
 )
 
@@ -356,7 +357,7 @@ def recording_bytes(scene: Scene, *, trail: int = 20, c2_half_length: float | No
         back = np.maximum(np.arange(Tv)[:, None] - (k - 1) + np.arange(k)[None, :], 0)  # (T, K)
         strips = np.ascontiguousarray(q[back].transpose(0, 2, 1, 3).reshape(Tv * n, k, 2))
         static(f"{WORLD}/trails",
-               rr.LineStrips2D.from_fields(colors=[tuple(c) + (220,) for c in SITE_PALETTE[np.arange(n) % 10]],
+               rr.LineStrips2D.from_fields(colors=[tuple(c) + (220,) for c in SITE_PALETTE[np.arange(n) % len(SITE_PALETTE)]],
                                            radii=[-1.25], draw_order=20.0))
         rec.send_columns(f"{WORLD}/trails", indexes=index(rows),
                          columns=rr.LineStrips2D.columns(strips=strips).partition([n] * Tv))
@@ -380,7 +381,7 @@ def recording_bytes(scene: Scene, *, trail: int = 20, c2_half_length: float | No
         idx = index(rows)
         truth, hat, std = scene.p_tilde[rows], scene.p_tilde_hat[rows], scene.p_tilde_std[rows]
         for j in range(n):
-            c = tuple(int(v) for v in SITE_PALETTE[j % 10])
+            c = tuple(int(v) for v in SITE_PALETTE[j % len(SITE_PALETTE)])
             band = tuple(int(v) for v in (np.asarray(c) * 0.45 + 255 * 0.55))
             for ent, values, color, width, name in (
                 (f"/series/site{j}/truth", truth[:, j], (0, 0, 0), 2.0, f"p̃ true, site {j}"),

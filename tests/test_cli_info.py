@@ -131,3 +131,49 @@ def test_help_of_info(capsys):
     out = capsys.readouterr().out
     assert "usage: pursuit-replay info" in out and "--json" in out
     assert main(["info", str(GOLDEN)]) == 0
+
+
+def test_info_prints_the_time_range_in_utc_for_a_log_with_a_start_time(tmp_path, capsys):
+    """A schema-2 log with a start time: the range in ISO 8601 UTC beside the duration, each
+    end computed here from the start time with datetime arithmetic; the JSON has both."""
+    from datetime import datetime, timedelta, timezone
+
+    from test_rerun_export import write_front_log
+
+    steps, dt_s, unit = 12, 3.0, 3600.0  # write_front_log: 12 steps of 3 units of an hour
+    log = write_front_log(tmp_path / "utc.mcap", steps=steps, start_time="2014-06-01T06:30:00+02:00",
+                          time_unit_s=unit)
+    assert main(["info", str(log)]) == 0
+    out = capsys.readouterr().out
+    start = datetime(2014, 6, 1, 4, 30, tzinfo=timezone.utc)
+    end = start + timedelta(seconds=(steps - 1) * dt_s * unit)
+    assert end.isoformat() == "2014-06-02T13:30:00+00:00"
+    line = next(ln for ln in out.splitlines() if ln.startswith("time range"))
+    assert line.startswith("time range   2014-06-01T04:30:00Z – 2014-06-02T13:30:00Z UTC, "
+                           "118800 s (1 d 9 h)"), line
+    assert main(["info", str(log), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["time_range_utc"] == ["2014-06-01T04:30:00Z", "2014-06-02T13:30:00Z"]
+    assert doc["duration_s"] == (steps - 1) * dt_s * unit
+
+
+def test_info_keeps_the_relative_range_for_a_version_1_log(capsys):
+    assert open_log(GOLDEN).schema_version == "1"
+    assert main(["info", str(GOLDEN)]) == 0
+    out = capsys.readouterr().out
+    assert "time range   0 s – 24.5 s (410 messages)" in out and "UTC" not in out
+    assert main(["info", str(GOLDEN), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["time_range_utc"] is None and doc["duration_s"] == 24.5
+
+
+def test_utc_and_duration_text():
+    from pursuit_replay.commands.info import duration_text, utc_text
+
+    assert utc_text(0) == "1970-01-01T00:00:00Z"
+    assert utc_text(1_401_580_800_000_000_000) == "2014-06-01T00:00:00Z"  # date -ud @1401580800
+    assert utc_text(1_401_580_800_250_000_000) == "2014-06-01T00:00:00.25Z"
+    assert utc_text(1_401_580_800_000_000_001) == "2014-06-01T00:00:00.000000001Z"
+    assert duration_text(24.5) == "24.5 s"
+    assert duration_text(3600) == "3600 s (1 h)"
+    assert duration_text(7 * 86400 + 90) == "604890 s (7 d 2 min)"

@@ -463,3 +463,34 @@ def test_front_contours_equal_contourpys_default_generator():
         assert len(got[k]) == len(want)
         for a, b in zip(got[k], want):
             np.testing.assert_array_equal(a, b)
+
+
+def _cielab(rgb) -> np.ndarray:
+    """sRGB (0–255) → CIELAB (D65), by the CIE / IEC 61966-2-1 formulas."""
+    c = np.asarray(rgb, float)[..., :3] / 255
+    c = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = c @ m.T / np.array([0.95047, 1.0, 1.08883])
+    d = 6 / 29
+    f = np.where(xyz > d**3, np.cbrt(xyz), xyz / (3 * d**2) + 4 / 29)
+    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
+
+
+def test_site_colours_are_far_from_packet_fate_colours_and_each_other():
+    """No trail / series colour may be mistaken for a vehicle's packet fate: CIE76 ΔE ≥ 25 from
+    every fate colour (ΔE ≈ 2.3 is a just-noticeable difference) and from every other site."""
+    from pursuit_replay.rerun_export import FATE_COLORS, SITE_PALETTE
+
+    # the conversion itself, against published values: sRGB white is L* = 100, a* = b* = 0;
+    # pure red (255, 0, 0) is L*a*b* ≈ (53.24, 80.09, 67.20)
+    np.testing.assert_allclose(_cielab([255, 255, 255]), [100, 0, 0], atol=0.05)
+    np.testing.assert_allclose(_cielab([255, 0, 0]), [53.24, 80.09, 67.20], atol=0.1)
+    sites, fates = _cielab(SITE_PALETTE), _cielab(FATE_COLORS)
+    assert len(SITE_PALETTE) >= 8  # the paper's 8 sites each have their own colour
+    to_fate = np.linalg.norm(sites[:, None] - fates[None], axis=-1)
+    assert to_fate.min() >= 25, to_fate.min(axis=1)
+    pair = np.linalg.norm(sites[:, None] - sites[None], axis=-1)[np.triu_indices(len(sites), 1)]
+    assert pair.min() >= 25
+    # the fate colours are far apart from one another too
+    fpair = np.linalg.norm(fates[:, None] - fates[None], axis=-1)[np.triu_indices(4, 1)]
+    assert fpair.min() >= 25

@@ -1,6 +1,7 @@
 """``pursuit-replay info LOG``: what a mission log holds (DESIGN.md, the log contract).
 
-Topics and message counts, the time range, a summary of the configuration, the status (and the
+Topics and message counts, the time range (in UTC, ISO 8601, where the log has a ``start_time``:
+schema version 2; from the start otherwise), a summary of the configuration, the status (and the
 error of a failed mission), whether the file was truncated, and the per-vehicle delivered
 fractions of the sensor and command packets beside the configured β_j and α_j (paper §6.1).
 """
@@ -13,7 +14,8 @@ from typing import Any
 
 from .. import schema
 
-__all__ = ["HELP", "add_arguments", "run", "log_summary", "format_summary"]
+__all__ = ["HELP", "add_arguments", "run", "log_summary", "format_summary", "utc_text",
+           "duration_text"]
 
 HELP = "Show what a mission log holds: topics, counts, time range, configuration, status."
 
@@ -30,6 +32,30 @@ _SUMMARY_KEYS = tuple(k for k in schema.REQUIRED_CONFIG if k != "schema_version"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", metavar="LOG", help="an MCAP mission log")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def utc_text(ns: int) -> str:
+    """ISO 8601 UTC text of ``ns`` nanoseconds since the Unix epoch (``…Z``; the fraction of a
+    second only where there is one, to the nanosecond)."""
+    from datetime import datetime, timezone
+
+    sec, frac = divmod(int(ns), 1_000_000_000)
+    text = datetime.fromtimestamp(sec, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
+    if frac:
+        text += "." + f"{frac:09d}".rstrip("0")
+    return text + "Z"
+
+
+def duration_text(seconds: float) -> str:
+    """``seconds`` as ``S s`` and, from two minutes on, in days, hours and minutes beside it."""
+    out = f"{seconds:g} s"
+    if seconds >= 120:
+        m = int(round(seconds / 60))
+        d, rest = divmod(m, 24 * 60)
+        h, mins = divmod(rest, 60)
+        parts = [f"{d} d" * bool(d), f"{h} h" * bool(h), f"{mins} min" * bool(mins)]
+        out += " (" + " ".join(p for p in parts if p) + ")"
+    return out
 
 
 def log_summary(log: Any) -> dict[str, Any]:
@@ -59,6 +85,10 @@ def log_summary(log: Any) -> dict[str, Any]:
         "messages": sum(log.message_counts.values()),
         "time_range_ns": [lo, hi],
         "time_range_s": [lo / 1e9, hi / 1e9],
+        "duration_s": (hi - lo) / 1e9,
+        # log times are start_time + mission time where the configuration has a start time
+        "time_range_utc": ([utc_text(lo), utc_text(hi)]
+                           if log.config.get("start_time") is not None else None),
         "config": log.config,
         "channel_statistics": channels,
     }
@@ -93,7 +123,12 @@ def format_summary(summary: dict[str, Any]) -> str:
     )
     lines.append(f"schema       version {summary['schema_version']}")
     lo, hi = summary["time_range_s"]
-    lines.append(f"time range   {lo:g} s – {hi:g} s ({summary['messages']} messages)")
+    if summary.get("time_range_utc"):
+        a, b = summary["time_range_utc"]
+        lines.append(f"time range   {a} – {b} UTC, {duration_text(hi - lo)} "
+                     f"({summary['messages']} messages)")
+    else:
+        lines.append(f"time range   {lo:g} s – {hi:g} s ({summary['messages']} messages)")
     lines.append("configuration")
     for key in _SUMMARY_KEYS:
         if key in cfg:
