@@ -30,7 +30,7 @@ from .errors import PursuitError
 if TYPE_CHECKING:
     from .analysis import Analysis, Reader
 
-__all__ = ["CONTROLLER_COLORS", "fig10", "fig11", "write_figures", "nearest_r_phi"]
+__all__ = ["CONTROLLER_COLORS", "fig10", "fig10_figure", "fig11", "write_figures", "nearest_r_phi"]
 
 #: One colour per controller, the same in every figure.
 CONTROLLER_COLORS: dict[str, str] = {
@@ -71,28 +71,30 @@ def _save(fig, path: str | os.PathLike, dpi: int) -> Path:
 
 def fig10(analysis: Analysis, path: str | os.PathLike, *, baseline: str = "lower-bound",
           dpi: int = 120) -> Path:
-    """Write the Fig. 10 style summary.
+    """Write the Fig. 10 style summary (:func:`fig10_figure`) to ``path``."""
+    return _save(fig10_figure(analysis, baseline=baseline), path, dpi)
+
+
+def fig10_figure(analysis: Analysis, *, baseline: str = "lower-bound"):
+    """The Fig. 10 style summary as a matplotlib ``Figure``.
 
     Parameters
     ----------
     analysis : Analysis
-    path : path-like
-        The PNG to write.
     baseline : str, keyword-only
         Controller plotted on the left and subtracted on the right (the paper's Lower Bound).
-    dpi : int, keyword-only
 
     Returns
     -------
-    pathlib.Path
-        ``path``.
+    matplotlib.figure.Figure
 
     Notes
     -----
     Left: ``ε̄(d, baseline, r)`` with its 95 % interval (``ci95``) against r = Rφ/mean(|G|)² on a
     log axis, one colour per dataset; ``exact`` dashed in the same colour where present.
     Right, one panel per dataset: ``ε̄(d, c, r) − ε̄(d, baseline, r)`` for every other controller
-    c (zero line dotted).
+    c (zero line dotted). The legends sit outside the axes (the datasets' below the left panel,
+    the controllers' below the figure), so no legend covers a curve.
     """
     s = analysis.summary
     datasets = [str(d) for d in s["dataset"].values]
@@ -123,8 +125,9 @@ def fig10(analysis: Analysis, path: str | os.PathLike, *, baseline: str = "lower
     ax.set_ylabel(r"normalised RMS error of $\hat{\tilde p}$")
     ax.set_title(f"{baseline}" + (" and exact" if "exact" in ctrls else ""))
     ax.grid(True, which="both", alpha=0.25)
-    if plotted:
-        ax.legend(fontsize=7, frameon=False)
+    if plotted:  # below the axes: never over a curve
+        ax.legend(fontsize=7, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.2),
+                  ncols=2)
     else:
         ax.text(0.5, 0.5, f"no {baseline} missions", ha="center", va="center", transform=ax.transAxes)
     for k, d in enumerate(datasets):
@@ -147,11 +150,20 @@ def fig10(analysis: Analysis, path: str | os.PathLike, *, baseline: str = "lower
                 ax.plot(r[ok], y[ok], "-o", ms=3, lw=1.3, color=_color(c, j), label=c)
         if k == 0:
             ax.set_ylabel(f"normalised RMS error − {baseline}'s")
-        ax.legend(fontsize=7, frameon=False)
+    # one key for the controller panels (a controller has one colour in all of them), below the
+    # figure: a legend inside a panel sits over some dataset's curves
+    keyed: dict[str, object] = {}
+    for ax in axes[1:]:
+        for line in ax.get_lines():
+            if not line.get_label().startswith("_"):
+                keyed.setdefault(line.get_label(), line)
+    if keyed:
+        fig.legend(list(keyed.values()), list(keyed.keys()), loc="outside lower center",
+                   ncols=min(len(keyed), 8), fontsize=8, frameon=False)
     fig.suptitle(r"Estimation error: RMS over time of $(\hat{\tilde p} - \tilde p)$, averaged over "
                  "sites and instances,\nnormalised by the identification RMS "
                  "(cf. Reed & Hover 2014, Fig. 10)", fontsize=9)
-    return _save(fig, path, dpi)
+    return fig
 
 
 def nearest_r_phi(values: np.ndarray, target: float) -> float:

@@ -64,6 +64,7 @@ from .errors import PursuitError
 from .scene import Scene, read_scene
 
 __all__ = ["ExportResult", "export_rrd", "recording_bytes", "build_blueprint", "write_output",
+           "series_time_range", "series_value_range", "LEGEND_ROOM",
            "MAP_ORIGIN", "WORLD", "MAP_KEY", "SITE_PALETTE", "FATE_COLORS", "ENVIRONMENT_ERRNOS"]
 
 MAP_ORIGIN = "/map"
@@ -107,16 +108,20 @@ def build_blueprint(scene: Scene, *, y_up: bool = True):
     n = scene.n_sites
     x0, x1, y0, y1 = scene.sector
     y_range = [-y1, -y0] if y_up else [y0, y1]
-    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
-    series = dict(  # the whole mission, not a window around the cursor
-        axis_x=rrb.TimeAxis(view_range=whole),
+    t0, t1 = series_time_range(scene)
+    # the whole mission on the default timeline (mission_time), from its first to its last step
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=t0),
+                          end=rrb.TimeRangeBoundary.absolute(seconds=t1))
+    series = dict(  # every step's data queried, whatever the cursor
         time_ranges=[rrb.VisibleTimeRange(tl, start=rrb.TimeRangeBoundary.infinite(),
                                           end=rrb.TimeRangeBoundary.infinite())
                      for tl in ("mission_time", "step", "utc")],
         plot_legend=rrb.Corner2D.RightTop,
     )
     site_views = [
-        rrb.TimeSeriesView(name=f"site {j}", origin=f"/series/site{j}", **series)
+        rrb.TimeSeriesView(name=f"site {j}", origin=f"/series/site{j}",
+                           axis_x=rrb.TimeAxis(view_range=whole),
+                           axis_y=rrb.ScalarAxis(range=series_value_range(scene, j)), **series)
         for j in range(n)
     ]
     controller = str(scene.config.get("controller", "mission"))
@@ -126,8 +131,12 @@ def build_blueprint(scene: Scene, *, y_up: bool = True):
                               visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=y_range)),
             rrb.Vertical(
                 rrb.Tabs(*site_views, name="per site: p̃, p̃ˆ ± 2σ"),
-                rrb.TimeSeriesView(name="estimation error p̃ˆ − p̃, all sites",
-                                   origin="/series/error", **series),
+                # one line per site in its site's colour (as in its tab and its trail); a legend of
+                # N entries would cover most of this short plot, so it has none
+                rrb.TimeSeriesView(name="estimation error p̃ˆ − p̃, all sites (site colours)",
+                                   origin="/series/error", axis_x=rrb.TimeAxis(view_range=whole),
+                                   axis_y=rrb.ScalarAxis(range=series_value_range(scene, None)),
+                                   **{**series, "plot_legend": rrb.PlotLegend(visible=False)}),
                 rrb.Tabs(
                     rrb.TextLogView(name="events", origin="/events"),
                     rrb.TextDocumentView(name="configuration", origin="/mission"),
@@ -139,6 +148,37 @@ def build_blueprint(scene: Scene, *, y_up: bool = True):
         rrb.TimePanel(timeline="mission_time"),
         collapse_panels=True,
     )
+
+
+def series_time_range(scene: Scene) -> tuple[float, float]:
+    """``(first, last)`` mission time (s) of the time series, with 1 % of the span beyond the
+    last step, so the mission's end is in view and off the plot's edge."""
+    rows = np.flatnonzero(scene.has_truth & scene.has_estimate)
+    times = scene.time_s[rows] if rows.size else scene.time_s
+    t0, t1 = float(times[0]), float(times[-1])
+    return t0, t1 + 0.01 * max(t1 - t0, 1e-9)
+
+
+#: share of a plot's height left empty above the data for the legend (top right), per entry
+LEGEND_ROOM = 0.12
+
+
+def series_value_range(scene: Scene, site: int | None) -> tuple[float, float]:
+    """The y range of a time-series view: all its values (site ``site``: p̃ and p̃ˆ ± 2σ; None:
+    the errors of every site) with room above them for the legend's entries, so the legend in
+    the top-right corner covers no data."""
+    rows = np.flatnonzero(scene.has_truth & scene.has_estimate)
+    hat, std, truth = scene.p_tilde_hat[rows], scene.p_tilde_std[rows], scene.p_tilde[rows]
+    if site is None:  # the errors' plot: no legend
+        values, entries = hat - truth, 0
+    else:
+        h, s = hat[:, site], std[:, site]
+        values, entries = np.concatenate([truth[:, site], h + 2 * s, h - 2 * s]), 4
+    values = values[np.isfinite(values)]
+    lo, hi = (float(values.min()), float(values.max())) if values.size else (-1.0, 1.0)
+    span = max(hi - lo, 1e-9)
+    room = min(LEGEND_ROOM * entries, 1.2)  # legend height / data height, at most 1.2
+    return lo - 0.03 * span, hi + max(room, 0.03) * span
 
 
 def _recording_id(path: Path, config: dict[str, Any]) -> str:

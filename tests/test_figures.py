@@ -104,3 +104,47 @@ def test_cli_plots(sweep, tmp_path, capsys):
     for name in ("fig10.png", "fig11.png"):
         p = tmp_path / "plots" / name
         assert p.stat().st_size > 20_000 and name in err
+
+
+def _covered(fig) -> int:
+    """Points of the figure's curves (vertices and 25 points along each segment, in display
+    coordinates) that fall inside a legend's box."""
+    fig.canvas.draw()
+    rend = fig.canvas.get_renderer()
+    boxes = [lg.get_window_extent(rend) for lg in fig.legends]
+    boxes += [ax.get_legend().get_window_extent(rend) for ax in fig.axes if ax.get_legend()]
+    assert boxes, "the figure has no legend"
+    hits = 0
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            x, y = (np.asarray(v, float) for v in line.get_data())
+            ok = np.isfinite(x) & np.isfinite(y)
+            if ok.sum() == 0 or line.get_label().startswith("_") and line.get_linestyle() in (":",):
+                continue  # the dotted zero line is a reference, not data
+            xy = line.get_transform().transform(np.column_stack([x[ok], y[ok]]))
+            s = np.linspace(0, 1, 25)[:, None, None]
+            pts = (xy[:-1][None] * (1 - s) + xy[1:][None] * s).reshape(-1, 2) if len(xy) > 1 else xy
+            for b in boxes:
+                hits += int(((pts[:, 0] >= b.x0) & (pts[:, 0] <= b.x1)
+                             & (pts[:, 1] >= b.y0) & (pts[:, 1] <= b.y1)).sum())
+    return hits
+
+
+def test_fig10_legends_cover_no_curve_and_name_every_controller(sweep):
+    _, res = sweep
+    fig = figures.fig10_figure(res)
+    assert _covered(fig) == 0
+    (key,) = fig.legends
+    assert sorted(t.get_text() for t in key.get_texts()) == ["all-or-none", "exact", "loners"]
+    left = fig.axes[0].get_legend()
+    assert sorted(t.get_text() for t in left.get_texts()) == ["chained-mass", "chained-mass (exact)",
+                                                              "double-gyre"]
+
+
+def test_the_overlap_check_sees_a_legend_over_curves(sweep):
+    """The check itself: a legend put inside a panel, over its curves, is caught."""
+    _, res = sweep
+    fig = figures.fig10_figure(res)
+    ax = fig.axes[1]
+    ax.legend(loc="center", fontsize=30)
+    assert _covered(fig) > 0
