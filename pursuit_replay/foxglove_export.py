@@ -317,10 +317,10 @@ def foxglove_layout(scene: Scene) -> dict[str, Any]:
                         "far": 1e7, "targetOrientation": [0, 0, 0, 1]},
         "followMode": "follow-none", "followTf": FRAME,
         "scene": {"enableStats": False, "backgroundColor": "#ffffff"},
-        "transforms": {}, "imageMode": {},
+        "transforms": {},
         "topics": {"/scene": {"visible": True},
-                   "/field": {"visible": True, "colorField": "phi", "colorMode": "colormap",
-                              "colorMap": "turbo", "minValueAlpha": 0.6}},
+                   **({"/field": {"visible": True, "colorField": "phi", "colorMode": "colormap",
+                                  "colorMap": "turbo"}} if scene.field is not None else {})},
         "layers": {},
     }
     plot = {

@@ -326,3 +326,132 @@ def test_layout_file_and_cli(tmp_path, capsys):
     assert main(["export", str(GOLDEN), "-o", str(tmp_path / "g.bin"), "--format", "foxglove"]) == 0
     assert main(["export", str(GOLDEN), "-o", str(tmp_path / "g.bin2")]) == 2
     assert "cannot tell the format" in capsys.readouterr().err
+
+
+# ---- the layout, structurally: Foxglove's layout format ----------------------------------------
+#: panel types of an app layout's ``configById`` ids ("Type!id") and foxglove-sdk's typed config
+#: class of each (foxglove.layouts: ThreeDeePanel, PlotPanel, LogPanel, MapPanel)
+def _sdk_keys(cls, **kw) -> set[str]:
+    return set(cls(**kw)._to_dict())
+
+
+def _layout_problems(layout: dict, file: Path, n_sites: int) -> list[str]:
+    import foxglove.layouts as fl
+
+    panel_config = {"3D": fl.ThreeDeeConfig, "Plot": fl.PlotConfig, "RosOut": fl.LogConfig,
+                    "map": fl.MapConfig}
+    problems = []
+    if set(layout) != {"configById", "globalVariables", "userNodes", "playbackConfig", "layout"}:
+        problems.append(f"top-level keys {sorted(layout)}")
+    speed = layout.get("playbackConfig", {}).get("speed")
+    if not (isinstance(speed, (int, float)) and speed > 0):
+        problems.append(f"playback speed {speed!r}")
+    leaves: list[str] = []
+
+    def walk(node) -> None:  # the mosaic tree: a panel id, or a split of two nodes
+        if isinstance(node, str):
+            leaves.append(node)
+            return
+        if set(node) != {"first", "second", "direction", "splitPercentage"}:
+            problems.append(f"split node keys {sorted(node)}")
+        if node.get("direction") not in ("row", "column"):
+            problems.append(f"split direction {node.get('direction')!r}")
+        if not 0 < node.get("splitPercentage", -1) < 100:
+            problems.append(f"split percentage {node.get('splitPercentage')!r}")
+        walk(node["first"])
+        walk(node["second"])
+
+    walk(layout["layout"])
+    by_id = layout["configById"]
+    if sorted(leaves) != sorted(by_id) or len(set(leaves)) != len(leaves):
+        problems.append(f"panels in the layout {sorted(leaves)} != configured {sorted(by_id)}")
+    # the topics and schemas of the file itself, from its own records
+    with open(file, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schema_of = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+
+    def topic(name: str, want: str) -> None:
+        if name not in schema_of:
+            problems.append(f"topic {name} is not in {file.name}")
+        elif schema_of[name].name != want:
+            problems.append(f"topic {name} has schema {schema_of[name].name}, not {want}")
+
+    for pid, cfg in by_id.items():
+        kind, _, suffix = pid.partition("!")
+        if kind not in panel_config or not suffix:
+            problems.append(f"panel id {pid!r}: not Type!id with a known type")
+            continue
+        unknown = set(cfg) - _sdk_keys(panel_config[kind])
+        if unknown:
+            problems.append(f"{pid}: keys {sorted(unknown)} are not in foxglove-sdk's {panel_config[kind].__name__}")
+        if kind == "3D":
+            for key, cls in (("cameraState", fl.ThreeDeeCameraState), ("scene", fl.BaseRendererSceneSettings)):
+                extra = set(cfg.get(key, {})) - _sdk_keys(cls)
+                if extra:
+                    problems.append(f"{pid}.{key}: keys {sorted(extra)}")
+            settings = {"foxglove.SceneUpdate": fl.BaseRendererSceneUpdateTopicSettings,
+                        "foxglove.Grid": fl.BaseRendererGridTopicSettings}
+            for name, tcfg in cfg.get("topics", {}).items():
+                want = "foxglove.SceneUpdate" if name == "/scene" else "foxglove.Grid"
+                topic(name, want)
+                extra = set(tcfg) - _sdk_keys(settings[want])
+                if extra:
+                    problems.append(f"{pid}.topics[{name}]: keys {sorted(extra)}")
+        elif kind == "Plot":
+            series = json.loads(schema_of["/series"].data) if "/series" in schema_of else {}
+            for path in cfg["paths"]:
+                extra = set(path) - _sdk_keys(fl.PlotSeries, value="/x.y")
+                if extra:
+                    problems.append(f"{pid} path keys {sorted(extra)}")
+                name, _, rest = path["value"].partition(".")
+                fld, _, index = rest.partition("[")
+                topic(name, "pursuit_replay.SiteSeries")
+                if fld not in series.get("properties", {}):
+                    problems.append(f"{pid}: {path['value']}: no field {fld!r} in /series")
+                if not (index.endswith("]") and 0 <= int(index[:-1]) < n_sites):
+                    problems.append(f"{pid}: {path['value']}: index outside the {n_sites} sites")
+        elif kind == "RosOut":
+            topic(cfg["topicToRender"], "foxglove.Log")
+        elif kind == "map":
+            topic(cfg["followTopic"], "foxglove.LocationFix")
+    return problems
+
+
+def test_layout_is_a_foxglove_layout_of_the_files_topics(tmp_path):
+    """The shipped layout, checked against Foxglove's layout format: the app's layout file
+    structure (configById, mosaic tree of "Type!id" panels), every panel's settings known to
+    foxglove-sdk's typed layout classes, every topic and message path in the exported file with
+    the schema the panel reads. With and without geo-referencing (the Map panel)."""
+    log = write_front_log(tmp_path / "l.mcap", start_time=START, time_unit_s=3600.0)
+    cfg = dict(open_log(log).config, geo_origin=GEO)
+    geo_log = tmp_path / "geo.mcap"
+    _rewrite_with_config(log, geo_log, cfg)
+    for src, panels in ((log, {"3D", "Plot", "RosOut"}), (geo_log, {"3D", "Plot", "RosOut", "map"})):
+        out = tmp_path / f"{src.stem}.foxglove.mcap"
+        export_foxglove(src, out)
+        layout = json.loads(layout_path(out).read_text())
+        assert _layout_problems(layout, out, cfg["n_sites"]) == []
+        assert {k.partition("!")[0] for k in layout["configById"]} == panels
+
+
+def test_layout_check_finds_problems(tmp_path):
+    """The check itself catches a wrong panel type, an unknown setting, a missing topic and a
+    site index outside the mission."""
+    log = write_front_log(tmp_path / "l.mcap")
+    out = tmp_path / "l.foxglove.mcap"
+    export_foxglove(log, out)
+    good = json.loads(layout_path(out).read_text())
+    bad = json.loads(json.dumps(good))
+    three_d = next(k for k in bad["configById"] if k.startswith("3D!"))
+    bad["configById"][three_d]["imageMode"] = {}
+    bad["configById"][three_d]["topics"]["/nowhere"] = {"visible": True}
+    plot = next(k for k in bad["configById"] if k.startswith("Plot!"))
+    bad["configById"][plot]["paths"][0]["value"] = "/series.error[99]"
+    bad["configById"]["Bogus!x"] = bad["configById"].pop(plot)
+    bad["layout"] = json.loads(json.dumps(bad["layout"]).replace(f'"{plot}"', '"Bogus!x"'))
+    found = "\n".join(_layout_problems(bad, out, 6))
+    for what in ("imageMode", "/nowhere", "Bogus!x"):
+        assert what in found, found
+    bad2 = json.loads(json.dumps(good))
+    bad2["configById"][plot]["paths"][0]["value"] = "/series.error[99]"
+    assert "index outside" in "\n".join(_layout_problems(bad2, out, 6))
