@@ -371,3 +371,67 @@ def test_fast_field_path_random_byte_edits():
         payloads[k] = bytes(p)
         answered += _agree(payloads)
     assert answered > 100  # many edits keep a valid field (digits for digits): the path is used
+
+
+# ---- zstd chunks decompressed ahead on threads: the same reads, the same errors ----------------
+def _outcome(path: Path):
+    """What read_log makes of a file: its arrays, or the error's text."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            log = read_log(path)
+        except LogError as exc:
+            return ("LogError", str(exc))
+    return ("read", log.truncated, log.status,
+            {t: {k: v.tobytes() for k, v in a.items()} for t, a in log.arrays.items()})
+
+
+@pytest.mark.parametrize("crcs", [True, False])
+def test_prefetched_chunks_read_and_fail_exactly_as_the_walk(monkeypatch, tmp_path, crcs):
+    """Every chunk prefetched (threshold 0) or none (threshold ∞): the same arrays and the same
+    error text, on a good log and on 150 damaged copies (bytes changed, cut; fixed seed) of a
+    zstd log with CRCs and without (so damaged frames reach the decompressor and the walk)."""
+    from _reencode import Profile, read_content, write_python
+
+    import pursuit_replay.scan as scan_mod
+    from recorders.synthetic import record_synthetic_mission
+
+    src = record_synthetic_mission(tmp_path / "src.mcap", n_sites=3, n_steps=8, seed=2)
+    data = bytearray(write_python(read_content(src.read_bytes()),
+                                  Profile("z", chunk_size=700, crcs=crcs)))
+    rng = np.random.default_rng(99)
+    path = tmp_path / "p.mcap"
+    kinds = set()
+    for k in range(151):
+        b = bytearray(data)
+        if k:
+            for i in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
+                b[i] = int(rng.integers(0, 256))
+            if rng.random() < 0.2:
+                b = b[: int(rng.integers(8, len(b)))]
+        path.write_bytes(bytes(b))
+        monkeypatch.setattr(scan_mod, "PREFETCH_MIN_BYTES", 0)
+        ahead = _outcome(path)
+        monkeypatch.setattr(scan_mod, "PREFETCH_MIN_BYTES", 1 << 62)
+        walk = _outcome(path)
+        assert ahead == walk
+        kinds.add(ahead[0])
+        if k == 0:
+            assert ahead[0] == "read" and "/field" in ahead[3]
+    assert kinds == {"read", "LogError"}
+
+
+def test_prefetch_is_used_on_a_large_log_and_skips_small_ones(monkeypatch, tmp_path):
+    import pursuit_replay.scan as scan_mod
+    from recorders.synthetic import record_synthetic_mission
+
+    src = record_synthetic_mission(tmp_path / "s.mcap", n_sites=3, n_steps=8, seed=2)
+    buf = src.read_bytes()
+    assert scan_mod._prefetch_zstd(buf, scan_mod.DEFAULT_LIMITS) == {}  # far below 8 MiB
+    monkeypatch.setattr(scan_mod, "PREFETCH_MIN_BYTES", 0)
+    got = scan_mod._prefetch_zstd(buf, scan_mod.DEFAULT_LIMITS)
+    sc = scan_mod.scan_mcap(src)
+    assert len(got) >= 2 and sc.message_count > 0
+    # a cap below a chunk's declared size: nothing prefetched past it (the walk names it)
+    tiny = scan_mod.ScanLimits(max_chunk_bytes=16)
+    assert scan_mod._prefetch_zstd(buf, tiny) == {}
