@@ -126,7 +126,7 @@ def fig10_figure(analysis: Analysis, *, baseline: str = "lower-bound"):
     ax.set_title(f"{baseline}" + (" and exact" if "exact" in ctrls else ""))
     ax.grid(True, which="both", alpha=0.25)
     if plotted:  # below the axes: never over a curve
-        ax.legend(fontsize=7, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.2),
+        ax.legend(fontsize=7, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.3),
                   ncols=2)
     else:
         ax.text(0.5, 0.5, f"no {baseline} missions", ha="center", va="center", transform=ax.transAxes)

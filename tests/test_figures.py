@@ -127,6 +127,13 @@ def _covered(fig) -> int:
             for b in boxes:
                 hits += int(((pts[:, 0] >= b.x0) & (pts[:, 0] <= b.x1)
                              & (pts[:, 1] >= b.y0) & (pts[:, 1] <= b.y1)).sum())
+    # nor an axis label or tick label
+    for ax in fig.axes:
+        texts = [ax.xaxis.label, ax.yaxis.label, ax.title, *ax.get_xticklabels(), *ax.get_yticklabels()]
+        for t in texts:
+            if t.get_text() and t.get_visible():
+                e = t.get_window_extent(rend)
+                hits += sum(bool(e.overlaps(b)) for b in boxes)
     return hits
 
 
