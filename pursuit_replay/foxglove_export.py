@@ -22,7 +22,10 @@ and the packets they lost (§6.1), p̃, p̃ˆ and p̃ˆ − p̃ per site) with t
 ``/events``           ``foxglove.Log``: every step with a lost packet, and a failed or cut mission
 
 Message log times are the log's real times (its ``start_time`` plus mission time, schema
-version 2; mission time from 0 for a version-1 log). :func:`export_foxglove` writes the file and a
+version 2; mission time from 0 for a version-1 log). The ``/scene`` messages are encoded in bulk
+by :mod:`pursuit_replay.foxglove_wire` (the bytes foxglove-sdk's encoder gives, tested) on a
+channel with Foxglove's own ``foxglove.SceneUpdate`` schema; the other messages are foxglove-sdk
+objects. The file's chunks are lz4-compressed. :func:`export_foxglove` writes the file and a
 layout (``*.layout.json``, import it in Foxglove: Layouts → Import) beside it;
 :func:`serve_foxglove` replays the same messages live over Foxglove's WebSocket protocol on a
 loopback port at a chosen speed.
