@@ -3,10 +3,13 @@
 Measures, in one run and beside its baseline:
 
 * the ensemble: 50 members × 176 output steps (25 identification + 25 simulation, §6.2.2) on
-  the 64 × 128 grid, from the cached tilted steady state, against the target of 2 minutes on
-  two cores; and the time per model step per member beside one bare Poisson solve (type-1 DST
-  forward, scale, inverse) for a block of members at the same precision, measured in the same
-  run — a step costs one solve plus the Arakawa Jacobian;
+  the 64 × 128 grid, from the cached tilted steady state, with the default SSP-RK3 stepping,
+  against the target of 2 minutes on two cores; the time per tendency evaluation per member
+  beside one bare Poisson solve (type-1 DST forward, scale, inverse) for a block of members at
+  the same precision, measured in the same run — an evaluation costs one solve plus the Arakawa
+  Jacobian, a RK3 step three evaluations;
+* the integrators: a small ensemble (5 members × 21 outputs from the same start) with SSP-RK3
+  and with the earlier AB3 stepping, in the same run;
 * the continuation: the tilted steady state computed from scratch (relaxation, then Newton
   continuation in δ_I) and read back from the cache, beside one banded LU of its Jacobian
   (the unit of a Newton iteration).
@@ -81,6 +84,21 @@ def run(*, quick: bool = False) -> dict[str, Any]:
     # make sure the user cache holds the tilted state, so the ensemble below times only itself
     dg.tilted_steady_state(params, cache=True)
 
+    # the two integrators on the same small ensemble, same run
+    small: dict[str, float] = {}
+    evals: dict[str, float] = {}
+    for integrator in ("rk3", "ab3"):
+        t0 = time.perf_counter()
+        s = dg.double_gyre(members=block, steps=21, seed=0, block=block, dtype=dtype,
+                           cache="spin-up", progress=False, integrator=integrator, workers=1)
+        small[integrator] = time.perf_counter() - t0
+        evals[integrator] = float(s.attrs["poisson_solves"])
+    # one tendency evaluation of a block at the tilted state, beside the bare Poisson solve
+    blk = dg._Block(params, block, np.dtype(dtype))
+    zt = np.ascontiguousarray(np.repeat(tilt.zeta[None], block, 0), dtype).reshape(-1)
+    ft = np.zeros_like(zt)
+    evaluation_block = _best(lambda: blk.tendency(zt, ft))
+
     t0 = time.perf_counter()
     ds = dg.double_gyre(members=members, steps=steps, seed=0, block=block, dtype=dtype,
                         cache="spin-up", progress=False)
@@ -88,8 +106,9 @@ def run(*, quick: bool = False) -> dict[str, Any]:
     compute = float(ds.attrs["compute_seconds"])
     substeps = float(ds.attrs["mean_substeps_per_output"])
     n_out = steps - 1 + int(ds.attrs["burn_in_outputs"])
-    model_steps = substeps * n_out
-    per_step_member_ms = 1e3 * compute / (model_steps * members)
+    n_blocks = -(-members // block)
+    evaluations = float(ds.attrs["poisson_solves"]) / n_blocks  # per member (block-wide solves)
+    per_eval_member_ms = 1e3 * min(evaluation_block, _best(lambda: blk.tendency(zt, ft))) / block
     poisson_member_ms = 1e3 * min(poisson_block, _best(lambda: solver.solve(zb))) / block
     target = 120.0 * (members * n_out) / (50 * 185)  # the 2-minute target, scaled in quick mode
     return {
@@ -98,10 +117,16 @@ def run(*, quick: bool = False) -> dict[str, Any]:
         "ensemble_s": round(total, 2),
         "ensemble_target_s": round(target, 2),
         "ensemble_within_target": bool(total <= target),
+        "integrator": str(ds.attrs["integrator"]),
         "substeps_per_output": round(substeps, 1),
-        "ms_per_step_per_member": round(per_step_member_ms, 4),
+        "tendency_evaluations_per_output": round(evaluations / n_out, 1),
+        "ms_per_evaluation_per_member": round(per_eval_member_ms, 4),
         "baseline_poisson_solve_per_member_ms": round(poisson_member_ms, 4),
-        "step_over_poisson": round(per_step_member_ms / poisson_member_ms, 2),
+        "evaluation_over_poisson": round(per_eval_member_ms / poisson_member_ms, 2),
+        "ensemble_compute_s": round(compute, 2),
+        "small_ensemble_rk3_s": round(small["rk3"], 3),
+        "baseline_small_ensemble_ab3_s": round(small["ab3"], 3),
+        "small_ensemble_evaluations_rk3_over_ab3": round(evals["rk3"] / evals["ab3"], 3),
         "continuation_from_scratch_s": round(cold, 2),
         "continuation_cached_s": round(warm, 3),
         "baseline_jacobian_lu_s": round(lu_s, 3),

@@ -1,7 +1,7 @@
 """Physics of the double-gyre solver (paper §5.2): operators, steady limits, instability.
 
 Everything is checked against closed forms (sine modes of the discrete Laplacian, the AB3
-stability polynomial, Sverdrup balance), against independent computations (a slicing
+and RK3 stability polynomials, Sverdrup balance), against independent computations (a slicing
 implementation of Arakawa's formula, a sparse direct steady solve vs time stepping) or against
 the scheme's known order — never against the code's own earlier output. Small grids and short
 times keep the file well under a minute.
@@ -205,9 +205,78 @@ def test_step_control_is_sharp_for_pure_diffusion() -> None:
     assert not math.isfinite(past) or past > 1e3  # the checkerboard mode explodes
 
 
+def test_rk3_stability_radius_matches_the_known_limits() -> None:
+    theta, radius = dg._radius_table("rk3")
+    # R(z) = 1 + z + z²/2 + z³/6: |R(iy)|² = 1 − y⁴/12 + y⁶/36 ≤ 1 iff |y| ≤ √3, and on the
+    # negative real axis R(−x) = −1 at x = 2.5127 (Hairer & Wanner, Solving ODEs II, §IV.2)
+    assert abs(radius[0] - math.sqrt(3.0)) <= 0.0026
+    assert abs(radius[-1] - 2.5127) <= 0.0026
+    # every tabulated point is inside the region, one scan step further is not
+    z = radius * np.exp(1j * theta)
+    assert np.all(dg._rk3_amplification(z) <= 1 + 1e-9)
+    assert np.all(dg._rk3_amplification((radius + 0.0025) * np.exp(1j * theta)) > 1 - 1e-9)
+
+
+def test_rk3_step_control_is_sharp_for_pure_diffusion() -> None:
+    # as for AB3: only the viscous constraint, ν σ_max Δt ≤ 2.5127 (the real-axis limit)
+    p = GyreParameters(n=16, rossby=1e6, reynolds=0.05)
+    limit = dg.stable_dt(p, 0.0, cfl=1.0, integrator="rk3")
+    d = p.dx
+    sigma_max = (4 * math.sin(15 * math.pi / 32) ** 2 + 4 * math.sin(31 * math.pi / 64) ** 2) / d**2
+    assert limit == pytest.approx(2.5127 / (p.nu * sigma_max), rel=0.01)
+    z0 = np.zeros(p.padded_shape)
+    z0[1:-1, 1:-1] = np.random.default_rng(0).standard_normal(p.interior_shape)
+
+    def grow(dt: float, n_steps: int = 400) -> float:
+        b = dg._Block(p, 1, np.dtype("float64"))
+        b.F_core[:] = 0.0
+        z = z0.reshape(-1).copy()
+        with np.errstate(over="ignore", invalid="ignore"):
+            b.advance_rk3(z, n_steps, dt)
+        return float(np.max(np.abs(z)))
+
+    assert grow(0.9 * limit) < 1.0
+    past = grow(1.1 * limit)
+    assert not math.isfinite(past) or past > 1e3
+
+
+def test_rk3_and_ab3_are_third_order_and_agree_within_their_truncation_errors() -> None:
+    # The default stepper (SSP-RK3) against the earlier one (AB3) on the full nonlinear
+    # equations, from a vigorous smooth state (max |ζ| ≈ 60, advection and viscosity both
+    # limiting the step), over 5 outputs of 0.02: each converges at third order to a
+    # reference at a 16× smaller step, and at their own stability-limited steps they differ
+    # by no more than the sum of their errors, each estimated by Richardson extrapolation
+    # e(h) ≈ |z_h − z_{h/2}| / (1 − 2^−q) with the lowest order q = 2.7 the test admits.
+    p = GyreParameters(n=32, rossby=1.6e-3, reynolds=25.0)
+    z0 = 60.0 * dg.smooth_perturbations(p, [np.random.default_rng(7)])[0]
+    b = dg._Block(p, 1, np.dtype("float64"))
+    b.solve_psi(z0.reshape(-1).copy())
+    speed = 1.1 * float(b.speeds().max())
+    k = {i: math.ceil(0.02 / dg.stable_dt(p, speed, integrator=i)) for i in ("rk3", "ab3")}
+    assert k["ab3"] > k["rk3"]  # RK3 takes fewer, longer steps
+
+    def run(integrator: str, substeps: int) -> np.ndarray:
+        return integrate(p, z0, steps=6, dt_out=0.02, integrator=integrator, substeps=substeps,
+                         keep="last")
+
+    ref = run("rk3", 16 * k["rk3"])
+    scale = float(np.max(np.abs(ref)))
+    estimate = 0.0
+    z_at = {}
+    for integrator, n in k.items():
+        z1, z2, z4 = (run(integrator, n * f) for f in (1, 2, 4))
+        e1, e2, e4 = (float(np.max(np.abs(z - ref))) for z in (z1, z2, z4))
+        for coarse, fine in ((e1, e2), (e2, e4)):
+            assert 2.7 <= math.log2(coarse / fine) <= 3.3, integrator
+        assert e1 < 1e-2 * scale  # a small error at the stability-limited step
+        estimate += float(np.max(np.abs(z1 - z2))) / (1 - 2**-2.7)
+        z_at[integrator] = z1
+    assert float(np.max(np.abs(z_at["rk3"] - z_at["ab3"]))) <= estimate
+
+
 def test_blow_up_is_an_ensemble_error_naming_member_and_step(monkeypatch: pytest.MonkeyPatch) -> None:
     p = GyreParameters(n=16, rossby=1e-3, reynolds=1.0)
-    monkeypatch.setattr(dg, "ab3_stable_dt", lambda *a, **k: 0.05)  # far past any limit
+    monkeypatch.setattr(dg, "stable_dt", lambda *a, **k: 0.05)  # far past any limit
     z0 = np.zeros(p.padded_shape)
     with pytest.raises(EnsembleError, match=r"member 0, output step \d+.*Lower cfl"):
         integrate(p, z0, steps=20, dt_out=0.05)

@@ -77,11 +77,18 @@ Second-order finite differences on ``n × 2n`` cells (``n`` a power of two, spac
 ``d = 1/n``): the Poisson problem ``∇²ψ = ζ`` is inverted exactly for the 5-point Laplacian by
 type-1 discrete sine transforms (fast because ``n`` and ``2n`` are powers of two); the
 Jacobian is Arakawa's (1966) nine-point form, which conserves the discrete energy and enstrophy
-(``Σ ψ J = Σ ζ J = 0``) and is antisymmetric; time stepping is the third-order Adams–Bashforth
-scheme started by two steps of the SSP third-order Runge–Kutta scheme. The step is chosen at
-every output from the current velocities so that ``Δt λ`` lies inside the AB3 stability region
-for every grid mode (advection, β and viscosity), times a safety factor ``cfl``; a run that
-blows up anyway raises :class:`~pursuit_replay.errors.EnsembleError` naming the member and
+(``Σ ψ J = Σ ζ J = 0``) and is antisymmetric; time stepping is the three-stage, third-order
+strong-stability-preserving Runge–Kutta scheme of Shu & Osher (1988) (``integrator = "rk3"``,
+the default; ``"ab3"`` is the third-order Adams–Bashforth scheme started by two RK3 steps, the
+earlier default). The step is chosen at every output from the current velocities so that
+``Δt λ`` lies inside the scheme's stability region for every grid mode (advection, β and
+viscosity), times a safety factor ``cfl`` (:func:`stable_dt`). The stiffest modes here have
+viscous and advective parts of similar size, where RK3's region reaches ≈ 4× as far as AB3's
+for 3× the tendency evaluations: at the Hopf regime's speeds RK3 needs ≈ 1.4× fewer
+evaluations (58 against 82 per output); both are third order (tested) and at their own steps
+differ by less than their truncation errors, which over 10 outputs are ~10⁻⁴ of the
+perturbations (float32 round-off: ~5·10⁻⁶). A run that blows up anyway raises
+:class:`~pursuit_replay.errors.EnsembleError` naming the member and
 output step. Members are integrated in blocks of a few (vectorised over the block), in float32
 by default for the ensemble (float64 for the spin-up); the stencils work on flattened,
 contiguous padded arrays so that NumPy runs long loops.
@@ -94,6 +101,8 @@ R. J. Greatbatch and B. T. Nadiga, "Four-gyre circulation in a barotropic model 
 double-gyre wind forcing", J. Phys. Oceanogr. 30, 1461–1471, 2000.
 O. San, A. E. Staples, Z. Wang and T. Iliescu, "Approximate deconvolution large eddy simulation
 of a barotropic ocean circulation model", Ocean Modelling 40, 120–132, 2011.
+C.-W. Shu and S. Osher, "Efficient implementation of essentially non-oscillatory shock-capturing
+schemes", J. Comput. Phys. 77, 439–471, 1988.
 M. P. Ueckermann and P. F. J. Lermusiaux, "2.29 Finite Volume MATLAB Framework Documentation",
 MIT MSEAS report, 2012. B. Reed and F. Hover, Methods in Oceanography 10, 21–43, 2014, §5.2.
 """
@@ -131,6 +140,9 @@ __all__ = [
     "PoissonSolver",
     "arakawa_jacobian",
     "laplacian",
+    "Integrator",
+    "INTEGRATORS",
+    "stable_dt",
     "ab3_stable_dt",
     "SpinUp",
     "spin_up",
@@ -151,6 +163,13 @@ __all__ = [
 ]
 
 FloatName = Literal["float32", "float64"]
+
+Integrator = Literal["rk3", "ab3"]
+"""Time stepping: ``"rk3"`` the three-stage SSP Runge–Kutta scheme of Shu & Osher (the default),
+``"ab3"`` third-order Adams–Bashforth started by two RK3 steps (the earlier default)."""
+
+#: The time-stepping schemes.
+INTEGRATORS: Final[tuple[str, ...]] = ("rk3", "ab3")
 
 Regime = Literal["hopf", "stochastic-wind"]
 """``"hopf"``: members start near the tilted steady state just past its Hopf bifurcation (the
@@ -429,41 +448,63 @@ def laplacian(a: np.ndarray, dx: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------
-# Time-step control: the AB3 stability region
+# Time-step control: the stability regions of SSP-RK3 and AB3
 # ------------------------------------------------------------------------------------------
 
 
-@lru_cache(maxsize=1)
-def _ab3_radius_table() -> tuple[np.ndarray, np.ndarray]:
-    """Radius of the AB3 stability region along rays at angles 90°…180° (left half plane).
+def _rk3_amplification(z: np.ndarray) -> np.ndarray:
+    """|R(z)| of every three-stage third-order Runge–Kutta scheme: R = 1 + z + z²/2 + z³/6."""
+    return np.abs(1.0 + z * (1.0 + z * (0.5 + z / 6.0)))
 
-    ``λΔt = ρ e^{iθ}`` is stable when every root of
-    ``z³ − z² = λΔt (23 z² − 16 z + 5)/12`` has ``|z| ≤ 1``. For each ray the first unstable
-    radius is found by a fine scan (ρ step 0.0025) and then reduced by one step.
-    """
-    theta = np.deg2rad(np.linspace(90.0, 180.0, 91))
-    rho = np.arange(1, 481) * 0.0025
-    lam = rho[None, :] * np.exp(1j * theta)[:, None]  # (91, 480)
-    lam = lam.ravel()
-    comp = np.zeros((lam.size, 3, 3), complex)
-    # monic cubic z^3 + a2 z^2 + a1 z + a0
-    a2 = -1.0 - 23.0 * lam / 12.0
-    a1 = 16.0 * lam / 12.0
-    a0 = -5.0 * lam / 12.0
-    comp[:, 0, 0] = -a2
-    comp[:, 0, 1] = -a1
-    comp[:, 0, 2] = -a0
+
+def _ab3_amplification(z: np.ndarray) -> np.ndarray:
+    """Largest root modulus of ``ζ³ − ζ² = z (23 ζ² − 16 ζ + 5)/12`` (AB3's characteristic roots)."""
+    z = np.asarray(z, complex).ravel()
+    comp = np.zeros((z.size, 3, 3), complex)
+    # monic cubic ζ^3 + a2 ζ^2 + a1 ζ + a0
+    comp[:, 0, 0] = 1.0 + 23.0 * z / 12.0
+    comp[:, 0, 1] = -16.0 * z / 12.0
+    comp[:, 0, 2] = 5.0 * z / 12.0
     comp[:, 1, 0] = 1.0
     comp[:, 2, 1] = 1.0
-    rad = np.abs(np.linalg.eigvals(comp)).max(axis=1).reshape(theta.size, rho.size)
+    return np.abs(np.linalg.eigvals(comp)).max(axis=1)
+
+
+@lru_cache(maxsize=4)
+def _radius_table(integrator: Integrator = "rk3") -> tuple[np.ndarray, np.ndarray]:
+    """Radius of a scheme's stability region along rays at angles 90°…180° (left half plane).
+
+    ``λΔt = ρ e^{iθ}`` is stable when the amplification factor (RK3: ``|R(λΔt)|``; AB3: every
+    characteristic root) is ≤ 1. For each ray the first unstable radius is found by a fine
+    scan from the origin (ρ step 0.0025) and then reduced by one step, so the table is never
+    larger than the region.
+    """
+    if integrator not in INTEGRATORS:
+        raise EnsembleError(f"integrator = {integrator!r}; use one of {', '.join(INTEGRATORS)}")
+    theta = np.deg2rad(np.linspace(90.0, 180.0, 91))
+    top, amp = (1200, _rk3_amplification) if integrator == "rk3" else (480, _ab3_amplification)
+    rho = np.arange(1, top + 1) * 0.0025
+    lam = (rho[None, :] * np.exp(1j * theta)[:, None]).ravel()
+    rad = amp(lam).reshape(theta.size, rho.size)
     unstable = rad > 1.0 + 1e-9
     first = np.where(unstable.any(axis=1), unstable.argmax(axis=1), rho.size)
     radius = rho[np.maximum(first - 1, 0)]
     return theta, radius
 
 
-def ab3_stable_dt(params: GyreParameters, speed: float, *, cfl: float = 0.9) -> float:
-    """Largest AB3 step that keeps every grid mode inside the stability region, × ``cfl``.
+def _ab3_radius_table() -> tuple[np.ndarray, np.ndarray]:
+    """The AB3 stability radius table (:func:`_radius_table` with ``"ab3"``)."""
+    return _radius_table("ab3")
+
+
+def stable_dt(
+    params: GyreParameters,
+    speed: float,
+    *,
+    cfl: float = 0.9,
+    integrator: Integrator = "rk3",
+) -> float:
+    """Largest step of ``integrator`` that keeps every grid mode in its stability region, × ``cfl``.
 
     Frozen-coefficient analysis: for the sine/Fourier mode ``(k_x, k_y)`` the tendency has
     eigenvalue ``λ = −(ν σ + r) + i b`` with the viscous symbol
@@ -472,7 +513,11 @@ def ab3_stable_dt(params: GyreParameters, speed: float, *, cfl: float = 0.9) -> 
     ``|u| + |v|`` on the grid: the Arakawa Jacobian's symbol for a uniform flow is bounded mode
     by mode by the centred one, ``(|u||sin k_x d| + |v||sin k_y d|)/d`` (checked numerically),
     and the second term is the β term. The step is ``cfl · min_k ρ(arg λ)/|λ|``, ρ being the
-    radius of the AB3 region along that ray.
+    radius of the scheme's region along that ray (:func:`_radius_table`).
+
+    Per tendency evaluation SSP-RK3 goes further than AB3 here: the double gyre's stiffest
+    modes have viscous and advective parts of similar size (``arg λ`` ≈ 130°), where the RK3
+    region's radius (≈ 2.4) is about 4× AB3's (≈ 0.6) for 3× the evaluations.
 
     Parameters
     ----------
@@ -481,6 +526,8 @@ def ab3_stable_dt(params: GyreParameters, speed: float, *, cfl: float = 0.9) -> 
         Largest ``|u| + |v|`` on the grid.
     cfl : float, keyword-only
         Safety factor in (0, 1].
+    integrator : {"rk3", "ab3"}, keyword-only
+        The time-stepping scheme whose region applies.
     """
     if not (0 < cfl <= 1):
         raise EnsembleError(f"cfl = {cfl}; it must be in (0, 1]")
@@ -488,11 +535,16 @@ def ab3_stable_dt(params: GyreParameters, speed: float, *, cfl: float = 0.9) -> 
     b = abs(float(speed)) * smax + beta_term
     mag = np.hypot(a, b)
     ang = np.pi - np.arctan2(b, a)  # in [π/2, π]
-    theta, radius = _ab3_radius_table()
+    theta, radius = _radius_table(integrator)
     # conservative: the smaller radius of the two table rays around each angle
     idx = np.clip(np.searchsorted(theta, ang), 1, theta.size - 1)
     rho = np.minimum(radius[idx - 1], radius[idx])
     return float(cfl * np.min(rho / mag))
+
+
+def ab3_stable_dt(params: GyreParameters, speed: float, *, cfl: float = 0.9) -> float:
+    """:func:`stable_dt` for the AB3 scheme."""
+    return stable_dt(params, speed, cfl=cfl, integrator="ab3")
 
 
 @lru_cache(maxsize=16)
@@ -630,6 +682,12 @@ class _Block:
         s2 *= 2.0 / 3.0
         z += s2
 
+    def advance_rk3(self, z: np.ndarray, n_steps: int, dt: float) -> None:
+        """``n_steps`` steps of SSP-RK3 (self-starting: the step may change between calls)."""
+        f0 = self.hist[0]
+        for _ in range(int(n_steps)):
+            self.rk3_step(z, dt, f0)
+
     def advance(self, z: np.ndarray, n_steps: int, dt: float, started: int) -> int:
         """``n_steps`` steps of AB3 (RK3 until two past tendencies exist). Returns the count."""
         h = self.hist
@@ -662,12 +720,22 @@ def _run_block(
     first_member: int = 0,
     growth: float = 1.1,
     wind: np.ndarray | None = None,
+    integrator: Integrator = "rk3",
+    substeps: int | None = None,
 ) -> dict[str, Any]:
     """Integrate one block over ``n_out`` output intervals; step chosen per interval.
+
+    The number of sub-steps of each interval comes from :func:`stable_dt` at ``growth`` × the
+    block's largest current speed (or is ``substeps``, fixed). AB3 restarts its history (two
+    RK3 steps) whenever that number changes much; RK3 needs no history.
 
     ``wind`` (shape ``(m, n_out, K)``), if given, holds the wind-anomaly coefficients in force
     during each output interval (:meth:`_Block.set_wind_anomaly`).
     """
+    if integrator not in INTEGRATORS:
+        raise EnsembleError(f"integrator = {integrator!r}; use one of {', '.join(INTEGRATORS)}")
+    if substeps is not None and int(substeps) < 1:
+        raise EnsembleError(f"substeps = {substeps}; it must be >= 1")
     prm = block.params
     block.solve_psi(z)
     started = 0
@@ -677,13 +745,21 @@ def _run_block(
     for k in range(1, int(n_out) + 1):
         if wind is not None:
             block.set_wind_anomaly(wind[:, k - 1])
-        dt_max = ab3_stable_dt(prm, growth * float(block.speeds().max()), cfl=cfl)
-        need = max(1, math.ceil(dt_out / dt_max - 1e-9))
-        if need > n_sub or need < 0.85 * n_sub:
-            n_sub = need
-            started = 0  # restart the multistep history with RK3
+        if substeps is not None:
+            need = int(substeps)
+        else:
+            dt_max = stable_dt(prm, growth * float(block.speeds().max()), cfl=cfl,
+                               integrator=integrator)
+            need = max(1, math.ceil(dt_out / dt_max - 1e-9))
         with np.errstate(over="ignore", invalid="ignore"):  # a blow-up is reported below
-            started = block.advance(z, n_sub, dt_out / n_sub, started)
+            if integrator == "rk3":
+                n_sub = need
+                block.advance_rk3(z, n_sub, dt_out / n_sub)
+            else:
+                if need > n_sub or need < 0.85 * n_sub:
+                    n_sub = need
+                    started = 0  # restart the multistep history with RK3
+                started = block.advance(z, n_sub, dt_out / n_sub, started)
         subs.append(n_sub)
         zz = z.reshape(block.shape)
         amp = np.abs(zz).reshape(block.m, -1).max(axis=1)
@@ -712,6 +788,8 @@ def integrate(
     cfl: float = 0.9,
     wind_scale: np.ndarray | None = None,
     keep: Literal["all", "last"] = "all",
+    integrator: Integrator = "rk3",
+    substeps: int | None = None,
 ) -> np.ndarray:
     """Integrate members of the double gyre from ``zeta0`` (one block, no cache).
 
@@ -725,9 +803,14 @@ def integrate(
     dt_out : float
         Output interval (the time step is chosen inside it).
     dtype, cfl, wind_scale : keyword-only
-        Precision, AB3 safety factor, per-member wind amplitude multipliers.
+        Precision, safety factor on the stability limit, per-member wind amplitude multipliers.
     keep : {"all", "last"}
         Return every output ``(M, steps, ny+2, nx+2)`` or only the last ``(M, ny+2, nx+2)``.
+    integrator : {"rk3", "ab3"}, keyword-only
+        Time-stepping scheme (:data:`Integrator`).
+    substeps : int, keyword-only
+        Fixed sub-steps per output instead of the stability-limited choice (convergence tests;
+        a step past the stability limit blows up and raises).
     """
     z0 = np.asarray(zeta0, float)
     single = z0.ndim == 2
@@ -752,7 +835,8 @@ def integrate(
         if out is not None:
             out[:, k] = zc.reshape(block.shape)
 
-    _run_block(block, z, steps - 1, dt_out, cfl=cfl, on_output=record)
+    _run_block(block, z, steps - 1, dt_out, cfl=cfl, on_output=record, integrator=integrator,
+               substeps=substeps)
     if out is not None:
         return out[0] if single else out
     zf = z.reshape(block.shape).astype(float)
@@ -793,9 +877,10 @@ class SpinUp:
     from_cache: bool
 
 
-def _spin_key(params: GyreParameters, duration: float, cfl: float) -> dict[str, Any]:
+def _spin_key(params: GyreParameters, duration: float, cfl: float,
+              integrator: Integrator) -> dict[str, Any]:
     return {**params.as_dict(), "duration": float(duration), "cfl": float(cfl),
-            "solver": _SOLVER_VERSION}
+            "integrator": str(integrator), "solver": _SOLVER_VERSION}
 
 
 def spin_up(
@@ -805,6 +890,7 @@ def spin_up(
     cfl: float = 0.9,
     cache: bool = True,
     progress: bool = True,
+    integrator: Integrator = "rk3",
 ) -> SpinUp:
     """Spin the double gyre up from rest (float64, one member), with an on-disk cache.
 
@@ -812,7 +898,7 @@ def spin_up(
     """
     if not (math.isfinite(duration) and duration > 0):
         raise EnsembleError(f"spin-up duration = {duration}; it must be positive")
-    key = _spin_key(params, duration, cfl)
+    key = _spin_key(params, duration, cfl, integrator)
     if cache:
         hit = _cache.load_cached("double-gyre-spinup", key)
         if hit is not None:
@@ -833,7 +919,7 @@ def spin_up(
     z = np.zeros(block.size)
     bar = _cache.progress(n_out, "double-gyre spin-up", enabled=progress)
     try:
-        _run_block(block, z, n_out, duration / n_out, cfl=cfl,
+        _run_block(block, z, n_out, duration / n_out, cfl=cfl, integrator=integrator,
                    on_output=lambda k, zc: bar.update(1))
     finally:
         bar.close()
@@ -1304,7 +1390,10 @@ def tilted_steady_state(
     z0 = sym.zeta + branch * push_amplitude * float(np.max(np.abs(sym.zeta))) * push
     dt_relax = 0.05
     n_out = max(1, int(math.ceil(relax_time / dt_relax)))
-    z = integrate(p0, z0, steps=n_out + 1, dt_out=relax_time / n_out, keep="last")
+    # the relaxation only gives Newton its first guess (Newton then finds the root to 1e-10
+    # whatever the stepper); AB3 keeps the cached tilted states of earlier versions valid
+    z = integrate(p0, z0, steps=n_out + 1, dt_out=relax_time / n_out, keep="last",
+                  integrator="ab3")
     ny, nx = p0.interior_shape
     psi = PoissonSolver(nx, ny, p0.dx).solve(z[1:-1, 1:-1])
     state = newton_steady_state(p0, psi)
@@ -1435,6 +1524,7 @@ def double_gyre(
     block: int = 5,
     workers: int | None = None,
     cfl: float = 0.9,
+    integrator: Integrator = "rk3",
     cache: bool | Literal["spin-up"] = True,
     progress: bool = True,
 ) -> xr.Dataset:
@@ -1475,7 +1565,9 @@ def double_gyre(
         Threads integrating blocks concurrently (NumPy and the FFTs release the GIL); default
         one per CPU, at most one per block. The results do not depend on it.
     cfl : float, keyword-only
-        Safety factor on the AB3 stability limit.
+        Safety factor on the time stepper's stability limit (:func:`stable_dt`).
+    integrator : {"rk3", "ab3"}, keyword-only
+        Time-stepping scheme (:data:`Integrator`); part of the cache key.
     cache : bool or "spin-up", keyword-only
         Read and write the initial state (spin-up or tilted steady state) and the ensemble in
         the user cache folder (``$PURSUIT_REPLAY_CACHE`` or ``~/.cache/pursuit_replay``); the
@@ -1499,6 +1591,8 @@ def double_gyre(
     """
     if regime not in REGIMES:
         raise EnsembleError(f"regime = {regime!r}; use one of {', '.join(REGIMES)}")
+    if integrator not in INTEGRATORS:
+        raise EnsembleError(f"integrator = {integrator!r}; use one of {', '.join(INTEGRATORS)}")
     dflt = REGIMES[regime]
     rossby = float(dflt["rossby"] if rossby is None else rossby)
     reynolds = float(dflt["reynolds"] if reynolds is None else reynolds)
@@ -1538,7 +1632,7 @@ def double_gyre(
         spinup=float(spinup), dt_out=float(dt_out), perturbation=float(perturbation),
         wind_spread=float(wind_spread), wind_noise=float(wind_noise),
         wind_memory=float(wind_memory), wind_modes=wind_modes, burn_in=burn_in,
-        dtype=dtype, cfl=float(cfl),
+        dtype=dtype, cfl=float(cfl), integrator=str(integrator),
     )
     if use_cache:
         hit = _cache.load_cached("double-gyre", key)
@@ -1552,7 +1646,8 @@ def double_gyre(
         tilt = tilted_steady_state(params, cache=bool(cache), progress=progress)
         base = tilt.zeta
     else:
-        spin = spin_up(params, duration=spinup, cfl=cfl, cache=bool(cache), progress=progress)
+        spin = spin_up(params, duration=spinup, cfl=cfl, cache=bool(cache), progress=progress,
+                       integrator=integrator)
         base = spin.zeta
     t_start = _time.perf_counter()
     rms = float(np.sqrt(np.mean(base[1:-1, 1:-1] ** 2)))
@@ -1584,6 +1679,7 @@ def double_gyre(
                 bar.update(b1 - b0)
 
         info = _run_block(blk, z, n_int, dt_out, cfl=cfl, on_output=record, first_member=b0,
+                          integrator=integrator,
                           wind=None if wind is None else wind[b0:b1])
         stats["poisson"].append(blk.n_poisson)
         stats["substeps"].append(info["substeps"])
@@ -1639,6 +1735,7 @@ def double_gyre(
             "seed": -1 if isinstance(seed, np.random.Generator) else int(seed),
             "precision": dtype,
             "cfl": float(cfl),
+            "integrator": str(integrator),
             "mean_substeps_per_output": float(subs.mean()),
             "compute_seconds": float(seconds),
             "spinup_seconds": float(spin.seconds) if spin is not None else 0.0,
