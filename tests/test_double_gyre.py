@@ -621,3 +621,25 @@ def test_pc_weighting_shows_one_oscillator_and_cva_does_not(hopf_fp, tmp_path) -
     out = plots.save_figure(plots.hankel_weightings_figure({"cva": cva, "pc": pc}, 16, used="cva"),
                             tmp_path / "hsv.png")
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_identify_projects_the_default_ensemble_without_exclusions_at_several_cells(capsys) -> None:  # type: ignore[no-untyped-def]
+    # The default double gyre exactly as `pursuit-replay identify double-gyre` builds it
+    # (25 members × 176 outputs, seed 0, the regime's level Φ and region; in the user cache,
+    # which is keyed by every parameter): no member is excluded (P5), the FPs reach two grid
+    # cells RMS at most sites, and identify reports the amplitude of every site.
+    import argparse
+
+    from recorders.commands import identify
+
+    parser = argparse.ArgumentParser()
+    identify.add_arguments(parser)
+    assert identify.run(parser.parse_args(["double-gyre", "--prefilter", "0.5"])) == 0
+    out = capsys.readouterr().out
+    assert "P5  excluded realizations: 0 of 25" in out
+    line = next(ln for ln in out.splitlines() if "FP amplitude per site [grid cells]:" in ln)
+    cells = np.array([float(v) for v in line.split(":", 1)[1].split()])
+    assert cells.size == 8
+    assert np.sum(cells >= 2.0) >= 5  # "several cells", at most sites (§5.2)
+    assert np.all(cells > 1.0)

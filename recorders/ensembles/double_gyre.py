@@ -109,6 +109,7 @@ MIT MSEAS report, 2012. B. Reed and F. Hover, Methods in Oceanography 10, 21–4
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time as _time
@@ -135,6 +136,7 @@ __all__ = [
     "REGIMES",
     "MUNK_WIDTH",
     "HOPF_INERTIAL_WIDTH",
+    "HOPF_LEVEL",
     "TILT_START_INERTIAL_WIDTH",
     "GyreParameters",
     "PoissonSolver",
@@ -180,18 +182,29 @@ spun-up symmetric state below the pitchfork and are driven by red wind noise."""
 MUNK_WIDTH: Final[float] = 0.04
 HOPF_INERTIAL_WIDTH: Final[float] = 0.0395
 
-#: Defaults of each regime (every one can be overridden by its keyword).
+#: Default level Φ of the Hopf regime (relative vorticity, units U/L): the rim of the
+#: recirculation, ≈ 1.5 × the tilted state's RMS vorticity (61) and a third of its peak (265).
+#: The zero-vorticity line lies in the weak-gradient gap between the recirculation and the
+#: next crest of the meander downstream; where a member's meander is large that gap pinches
+#: and the zero line reconnects with the crest, so its FP jumps by ten cells or more in one
+#: step (P5 excludes the member). The rim has a strong gradient and is displaced smoothly.
+HOPF_LEVEL: Final[float] = 90.0
+
+#: Defaults of each regime: the dynamics (each can be overridden by its keyword of
+#: :func:`double_gyre`) and the projector's suggested level Φ and region (ensemble attributes).
 REGIMES: Final[dict[str, dict[str, Any]]] = {
     "hopf": dict(rossby=HOPF_INERTIAL_WIDTH**2, reynolds=HOPF_INERTIAL_WIDTH**2 / MUNK_WIDTH**3,
-                 perturbation=0.05, wind_noise=0.0, burn_in=10, region=(0.2, 0.5, 0.9, 1.5)),
+                 perturbation=0.05, wind_noise=0.0, burn_in=10, region=(0.25, 0.5, 0.9, 1.5),
+                 level=HOPF_LEVEL),
     "stochastic-wind": dict(rossby=1.0e-3, reynolds=16.0, perturbation=1e-4, wind_noise=0.03,
-                            burn_in=50, region=(0.05, 0.5, 0.75, 1.25)),
+                            burn_in=50, region=(0.05, 0.5, 0.75, 1.25), level=0.0),
 }
 
 #: Suggested region of interest for the reference front of the default (Hopf) regime, basin
-#: units: the jet's eastern end, where it wraps around the northern gyre's inertial recirculation
-#: and the meander is largest.
-DEFAULT_REGION: Final[tuple[float, float, float, float]] = (0.2, 0.5, 0.9, 1.5)
+#: units: the eastern end of the northern gyre's inertial recirculation, where the jet wraps
+#: around it and the meander is largest (west of x = 0.25 the rim runs into the western
+#: boundary layer, where the perturbations are small).
+DEFAULT_REGION: Final[tuple[float, float, float, float]] = (0.25, 0.5, 0.9, 1.5)
 
 _SOLVER_VERSION: Final[int] = 2
 
@@ -1626,7 +1639,7 @@ def double_gyre(
         raise EnsembleError(f"cache = {cache!r}; use True, False or 'spin-up'")
     use_cache = cache is True and not isinstance(seed, np.random.Generator)
     key = _ensemble_key(
-        **params.as_dict(), regime=regime, region=list(dflt["region"]), members=members,
+        **params.as_dict(), regime=regime, members=members,
         steps=steps,
         seed=None if isinstance(seed, np.random.Generator) else int(seed),
         spinup=float(spinup), dt_out=float(dt_out), perturbation=float(perturbation),
@@ -1638,6 +1651,10 @@ def double_gyre(
         hit = _cache.load_cached("double-gyre", key)
         if hit is not None:
             hit.attrs["from_cache"] = 1
+            # the level and region are suggestions for the projector, not part of the numbers
+            # (nor of the cache key): always the regime's current ones
+            hit.attrs["level"] = float(dflt["level"])
+            hit.attrs["region"] = json.dumps([float(v) for v in dflt["region"]])
             return _in_km(hit, length_scale_km)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     tilt: SteadyState | None = None
@@ -1703,7 +1720,7 @@ def double_gyre(
         y=y,
         dt=dt_out,
         source="double-gyre",
-        level=0.0,
+        level=float(dflt["level"]),
         scalar_name="relative vorticity",
         scalar_units="U/L",
         length_units="L",
