@@ -493,7 +493,11 @@ def test_newton_reproduces_the_picard_steady_state() -> None:
 
 @pytest.fixture(scope="module")
 def hopf(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    """The default regime's tilted steady state, its eigenmodes, and a small ensemble."""
+    """The default regime's tilted steady state (computed afresh), its eigenmodes, and the
+    default ensemble: 25 members × 176 outputs, seed 0, as `identify double-gyre` and the
+    study's identification use it (the paper identifies from 25 members; with 6 the order-16
+    fit is too loose to pin the slowest poles). The ensemble comes from the user cache, which is
+    keyed by every parameter and by the solver."""
     cache = tmp_path_factory.mktemp("hopf-cache")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("PURSUIT_REPLAY_CACHE", str(cache))
@@ -501,7 +505,7 @@ def hopf(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-d
                            reynolds=dg.REGIMES["hopf"]["reynolds"])
         tilt = dg.tilted_steady_state(p)
         stab = dg.linear_stability(p, tilt)
-        ens = dg.double_gyre(members=6, steps=176, seed=0, progress=False)
+    ens = dg.double_gyre(members=25, steps=176, seed=0, progress=False)
     return {"params": p, "tilt": tilt, "stability": stab, "ensemble": ens, "cache": str(cache)}
 
 
@@ -565,16 +569,16 @@ def test_fp_perturbations_are_a_travelling_wave(hopf, hopf_fp) -> None:  # type:
     S = np.mean(np.abs(X) ** 2, axis=(0, 2))
     T = y.shape[1]
     k = int(np.argmax(S[1:])) + 1
-    # a peak, not red noise: each bin's power is a mean of 6 members × 8 (correlated) sites, at
-    # least χ²(12)/12 per bin, so two bins of equal power differ by × 10 with p < 1e-4
+    # a peak, not red noise: each bin's power is a mean of 25 members × 8 (correlated) sites,
+    # at least χ²(50)/50 per bin, so two bins of equal power differ by × 10 with p < 1e-12
     assert k > 1 and S[k] > 10 * S[1]
     # near the linear period (21.8 outputs), lengthened by the finite amplitude (the meander
     # saturates towards a limit cycle); not the record length (red noise would peak there)
     period = hopf["stability"].period_outputs(0.02)
     assert period - period**2 / T <= T / k <= 1.5 * period
     # travelling wave: the cross-spectral phase at the peak has one sign for every neighbouring
-    # pair, of a few to tens of degrees, and the coherence is ≈ 1 (for K = 6 independent
-    # realizations the coherence of unrelated signals is ≈ 1/√K ≈ 0.4)
+    # pair, of a few to tens of degrees, and the coherence is ≈ 1 (for K = 25 independent
+    # realizations the coherence of unrelated signals is ≈ 1/√K ≈ 0.2)
     Xk = X[:, k, :]
     cs = np.mean(Xk[:, 1:] * np.conj(Xk[:, :-1]), axis=0)
     coh = np.abs(cs) / np.sqrt(np.mean(np.abs(Xk[:, 1:]) ** 2, 0) * np.mean(np.abs(Xk[:, :-1]) ** 2, 0))
