@@ -50,15 +50,18 @@ bifurcation): by :func:`linear_stability` on the Newton-continued branch, its gr
   ``perturbation = 5 %`` of the state's RMS vorticity — the ensemble's uncertainty is in the
   initial conditions (§2.7) — and are integrated ``burn_in = 10`` outputs before recording, with
   the steady wind. The meander grows along the jet and lengthens its period as it saturates
-  towards a limit cycle. Measured on 8 members × 176 outputs (seed 0, Φ = 0, the default
-  region around the jet's eastern end): 0/8 members excluded by the projector, FP RMS 1.1–3.6
-  grid cells per site (≥ 2 cells at 6 of 8), a spectral peak at 27.7 outputs (48× the power of
-  the lowest frequency), coherence ≥ 0.99 between neighbouring sites and a phase lag growing by
-  15–21° per site from site 0 to site 7: a wave travelling downstream along the front. On the
-  study's 25 identification members (references over all 25): FP RMS 0.77–2.51 cells (≥ 2 at 5
-  of 8 sites), 4 of 25 members excluded by P5's jump rule (z = 10.5–14 against 10, all at the
-  middle site 3), the identified model's slowest poles complex with period 23.4 outputs, and
-  with PC weighting a break in the Hankel singular values after the second (paper Fig. 4).
+  towards a limit cycle. The projector's suggested front is the rim of the northern
+  recirculation, ``Φ = 90`` (:data:`HOPF_LEVEL`), in the region ``x ∈ [0.25, 0.5]``,
+  ``y ∈ [0.9, 1.5]`` (:data:`DEFAULT_REGION`); the zero-vorticity line reconnects with the
+  meander's next crest in members with a large meander, and its FPs jump (P5). Measured on the
+  study's 25 identification members (seed 0, references over all 25, ``integrator = "rk3"``):
+  0 of 25 members excluded, FP RMS 1.27–2.49 grid cells (≥ 2 at 6 of 8 sites; seed 1: 0 of 25,
+  1.31–2.56, ≥ 2 at 6 of 8), no reference step clipped (P2), |Δp̄|/|Δp̃| ≈ 0.6 (P4), a spectral
+  peak at 25.1 outputs (39× the power of the lowest frequency), coherence ≥ 0.999 between
+  neighbouring sites and a phase lag of 12–18° per site, one sign from site 0 to site 7: a wave
+  travelling along the front. The identified model's slowest poles are complex with period
+  24.1 outputs, and with PC weighting the Hankel singular values break after the second
+  (paper Fig. 4).
 * ``regime = "stochastic-wind"`` — the earlier design, ``Ro = 0.001``, ``Re = 16`` (δ_I ≈
   0.032, just *below* the pitchfork), members started from the spun-up symmetric state and
   driven by red wind noise: each member's wind curl is ``F_m(y, t) = F(y) + (1/Ro) Σ_j a_mj(t)
@@ -68,8 +71,9 @@ bifurcation): by :func:`linear_stability` on the Newton-continued branch, its gr
   burn-in. Its least-damped mode is real (σ ≈ −2.9), so its FP perturbations are red noise
   (≈ 0.9 grid cells RMS, a seesaw across the jet), not a travelling wave.
 
-The scalar of the ensemble is the relative vorticity ζ, with default level Φ = 0: the line of
-zero vorticity between the gyres, where the jet is.
+The scalar of the ensemble is the relative vorticity ζ. Its suggested level Φ (attribute
+``level``) is the regime's: 90, the recirculation's rim, for ``"hopf"``; 0, the line of zero
+vorticity between the gyres where the jet is, for ``"stochastic-wind"``.
 
 Numerics
 --------
@@ -1599,7 +1603,7 @@ def double_gyre(
     -------
     xarray.Dataset
         The ensemble in the one form: ``phi`` = relative vorticity ζ at the interior grid
-        points (``x ∈ [d, 1 − d]``, ``y ∈ [d, 2 − d]``), level Φ = 0, ``region`` around the
+        points (``x ∈ [d, 1 − d]``, ``y ∈ [d, 2 − d]``), the regime's level Φ and ``region`` around the
         inter-gyre jet, the model parameters in the attributes.
     """
     if regime not in REGIMES:
