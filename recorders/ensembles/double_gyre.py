@@ -1603,8 +1603,8 @@ def double_gyre(
     -------
     xarray.Dataset
         The ensemble in the one form: ``phi`` = relative vorticity ζ at the interior grid
-        points (``x ∈ [d, 1 − d]``, ``y ∈ [d, 2 − d]``), the regime's level Φ and ``region`` around the
-        inter-gyre jet, the model parameters in the attributes.
+        points (``x ∈ [d, 1 − d]``, ``y ∈ [d, 2 − d]``), the regime's level Φ and
+        ``region`` (attributes), the model parameters in the attributes.
     """
     if regime not in REGIMES:
         raise EnsembleError(f"regime = {regime!r}; use one of {', '.join(REGIMES)}")
