@@ -1,7 +1,7 @@
 """Physics of the double-gyre solver (paper §5.2): operators, steady limits, instability.
 
 Everything is checked against closed forms (sine modes of the discrete Laplacian, the AB3
-stability polynomial, Sverdrup balance), against independent computations (a slicing
+and RK3 stability polynomials, Sverdrup balance), against independent computations (a slicing
 implementation of Arakawa's formula, a sparse direct steady solve vs time stepping) or against
 the scheme's known order — never against the code's own earlier output. Small grids and short
 times keep the file well under a minute.
@@ -205,9 +205,78 @@ def test_step_control_is_sharp_for_pure_diffusion() -> None:
     assert not math.isfinite(past) or past > 1e3  # the checkerboard mode explodes
 
 
+def test_rk3_stability_radius_matches_the_known_limits() -> None:
+    theta, radius = dg._radius_table("rk3")
+    # R(z) = 1 + z + z²/2 + z³/6: |R(iy)|² = 1 − y⁴/12 + y⁶/36 ≤ 1 iff |y| ≤ √3, and on the
+    # negative real axis R(−x) = −1 at x = 2.5127 (Hairer & Wanner, Solving ODEs II, §IV.2)
+    assert abs(radius[0] - math.sqrt(3.0)) <= 0.0026
+    assert abs(radius[-1] - 2.5127) <= 0.0026
+    # every tabulated point is inside the region, one scan step further is not
+    z = radius * np.exp(1j * theta)
+    assert np.all(dg._rk3_amplification(z) <= 1 + 1e-9)
+    assert np.all(dg._rk3_amplification((radius + 0.0025) * np.exp(1j * theta)) > 1 - 1e-9)
+
+
+def test_rk3_step_control_is_sharp_for_pure_diffusion() -> None:
+    # as for AB3: only the viscous constraint, ν σ_max Δt ≤ 2.5127 (the real-axis limit)
+    p = GyreParameters(n=16, rossby=1e6, reynolds=0.05)
+    limit = dg.stable_dt(p, 0.0, cfl=1.0, integrator="rk3")
+    d = p.dx
+    sigma_max = (4 * math.sin(15 * math.pi / 32) ** 2 + 4 * math.sin(31 * math.pi / 64) ** 2) / d**2
+    assert limit == pytest.approx(2.5127 / (p.nu * sigma_max), rel=0.01)
+    z0 = np.zeros(p.padded_shape)
+    z0[1:-1, 1:-1] = np.random.default_rng(0).standard_normal(p.interior_shape)
+
+    def grow(dt: float, n_steps: int = 400) -> float:
+        b = dg._Block(p, 1, np.dtype("float64"))
+        b.F_core[:] = 0.0
+        z = z0.reshape(-1).copy()
+        with np.errstate(over="ignore", invalid="ignore"):
+            b.advance_rk3(z, n_steps, dt)
+        return float(np.max(np.abs(z)))
+
+    assert grow(0.9 * limit) < 1.0
+    past = grow(1.1 * limit)
+    assert not math.isfinite(past) or past > 1e3
+
+
+def test_rk3_and_ab3_are_third_order_and_agree_within_their_truncation_errors() -> None:
+    # The default stepper (SSP-RK3) against the earlier one (AB3) on the full nonlinear
+    # equations, from a vigorous smooth state (max |ζ| ≈ 60, advection and viscosity both
+    # limiting the step), over 5 outputs of 0.02: each converges at third order to a
+    # reference at a 16× smaller step, and at their own stability-limited steps they differ
+    # by no more than the sum of their errors, each estimated by Richardson extrapolation
+    # e(h) ≈ |z_h − z_{h/2}| / (1 − 2^−q) with the lowest order q = 2.7 the test admits.
+    p = GyreParameters(n=32, rossby=1.6e-3, reynolds=25.0)
+    z0 = 60.0 * dg.smooth_perturbations(p, [np.random.default_rng(7)])[0]
+    b = dg._Block(p, 1, np.dtype("float64"))
+    b.solve_psi(z0.reshape(-1).copy())
+    speed = 1.1 * float(b.speeds().max())
+    k = {i: math.ceil(0.02 / dg.stable_dt(p, speed, integrator=i)) for i in ("rk3", "ab3")}
+    assert k["ab3"] > k["rk3"]  # RK3 takes fewer, longer steps
+
+    def run(integrator: str, substeps: int) -> np.ndarray:
+        return integrate(p, z0, steps=6, dt_out=0.02, integrator=integrator, substeps=substeps,
+                         keep="last")
+
+    ref = run("rk3", 16 * k["rk3"])
+    scale = float(np.max(np.abs(ref)))
+    estimate = 0.0
+    z_at = {}
+    for integrator, n in k.items():
+        z1, z2, z4 = (run(integrator, n * f) for f in (1, 2, 4))
+        e1, e2, e4 = (float(np.max(np.abs(z - ref))) for z in (z1, z2, z4))
+        for coarse, fine in ((e1, e2), (e2, e4)):
+            assert 2.7 <= math.log2(coarse / fine) <= 3.3, integrator
+        assert e1 < 1e-2 * scale  # a small error at the stability-limited step
+        estimate += float(np.max(np.abs(z1 - z2))) / (1 - 2**-2.7)
+        z_at[integrator] = z1
+    assert float(np.max(np.abs(z_at["rk3"] - z_at["ab3"]))) <= estimate
+
+
 def test_blow_up_is_an_ensemble_error_naming_member_and_step(monkeypatch: pytest.MonkeyPatch) -> None:
     p = GyreParameters(n=16, rossby=1e-3, reynolds=1.0)
-    monkeypatch.setattr(dg, "ab3_stable_dt", lambda *a, **k: 0.05)  # far past any limit
+    monkeypatch.setattr(dg, "stable_dt", lambda *a, **k: 0.05)  # far past any limit
     z0 = np.zeros(p.padded_shape)
     with pytest.raises(EnsembleError, match=r"member 0, output step \d+.*Lower cfl"):
         integrate(p, z0, steps=20, dt_out=0.05)
@@ -424,7 +493,11 @@ def test_newton_reproduces_the_picard_steady_state() -> None:
 
 @pytest.fixture(scope="module")
 def hopf(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    """The default regime's tilted steady state, its eigenmodes, and a small ensemble."""
+    """The default regime's tilted steady state (computed afresh), its eigenmodes, and the
+    default ensemble: 25 members × 176 outputs, seed 0, as `identify double-gyre` and the
+    study's identification use it (the paper identifies from 25 members; with 6 the order-16
+    fit is too loose to pin the slowest poles). The ensemble comes from the user cache, which is
+    keyed by every parameter and by the solver."""
     cache = tmp_path_factory.mktemp("hopf-cache")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("PURSUIT_REPLAY_CACHE", str(cache))
@@ -432,7 +505,7 @@ def hopf(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-d
                            reynolds=dg.REGIMES["hopf"]["reynolds"])
         tilt = dg.tilted_steady_state(p)
         stab = dg.linear_stability(p, tilt)
-        ens = dg.double_gyre(members=6, steps=176, seed=0, progress=False)
+    ens = dg.double_gyre(members=25, steps=176, seed=0, progress=False)
     return {"params": p, "tilt": tilt, "stability": stab, "ensemble": ens, "cache": str(cache)}
 
 
@@ -496,16 +569,16 @@ def test_fp_perturbations_are_a_travelling_wave(hopf, hopf_fp) -> None:  # type:
     S = np.mean(np.abs(X) ** 2, axis=(0, 2))
     T = y.shape[1]
     k = int(np.argmax(S[1:])) + 1
-    # a peak, not red noise: each bin's power is a mean of 6 members × 8 (correlated) sites, at
-    # least χ²(12)/12 per bin, so two bins of equal power differ by × 10 with p < 1e-4
+    # a peak, not red noise: each bin's power is a mean of 25 members × 8 (correlated) sites,
+    # at least χ²(50)/50 per bin, so two bins of equal power differ by × 10 with p < 1e-12
     assert k > 1 and S[k] > 10 * S[1]
     # near the linear period (21.8 outputs), lengthened by the finite amplitude (the meander
     # saturates towards a limit cycle); not the record length (red noise would peak there)
     period = hopf["stability"].period_outputs(0.02)
     assert period - period**2 / T <= T / k <= 1.5 * period
     # travelling wave: the cross-spectral phase at the peak has one sign for every neighbouring
-    # pair, of a few to tens of degrees, and the coherence is ≈ 1 (for K = 6 independent
-    # realizations the coherence of unrelated signals is ≈ 1/√K ≈ 0.4)
+    # pair, of a few to tens of degrees, and the coherence is ≈ 1 (for K = 25 independent
+    # realizations the coherence of unrelated signals is ≈ 1/√K ≈ 0.2)
     Xk = X[:, k, :]
     cs = np.mean(Xk[:, 1:] * np.conj(Xk[:, :-1]), axis=0)
     coh = np.abs(cs) / np.sqrt(np.mean(np.abs(Xk[:, 1:]) ** 2, 0) * np.mean(np.abs(Xk[:, :-1]) ** 2, 0))
@@ -552,3 +625,25 @@ def test_pc_weighting_shows_one_oscillator_and_cva_does_not(hopf_fp, tmp_path) -
     out = plots.save_figure(plots.hankel_weightings_figure({"cva": cva, "pc": pc}, 16, used="cva"),
                             tmp_path / "hsv.png")
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_identify_projects_the_default_ensemble_without_exclusions_at_several_cells(capsys) -> None:  # type: ignore[no-untyped-def]
+    # The default double gyre exactly as `pursuit-replay identify double-gyre` builds it
+    # (25 members × 176 outputs, seed 0, the regime's level Φ and region; in the user cache,
+    # which is keyed by every parameter): no member is excluded (P5), the FPs reach two grid
+    # cells RMS at most sites, and identify reports the amplitude of every site.
+    import argparse
+
+    from recorders.commands import identify
+
+    parser = argparse.ArgumentParser()
+    identify.add_arguments(parser)
+    assert identify.run(parser.parse_args(["double-gyre", "--prefilter", "0.5"])) == 0
+    out = capsys.readouterr().out
+    assert "P5  excluded realizations: 0 of 25" in out
+    line = next(ln for ln in out.splitlines() if "FP amplitude per site [grid cells]:" in ln)
+    cells = np.array([float(v) for v in line.split(":", 1)[1].split()])
+    assert cells.size == 8
+    assert np.sum(cells >= 2.0) >= 5  # "several cells", at most sites (§5.2)
+    assert np.all(cells > 1.0)
