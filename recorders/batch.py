@@ -6,33 +6,41 @@ They share every matrix of eqs. (4)–(6) and of the controller, and differ only
 :func:`run_batch` advances ``B`` such missions together: the states are ``(B, n)`` arrays and each
 step is one set of NumPy calls for the whole batch, instead of one set per mission.
 
-What each mission computes is exactly what :func:`recorders.mission.run_mission` computes:
+What each mission computes is what :func:`recorders.mission.run_mission` computes:
 
 * the random streams are the same Generators from the same seeds
   (``SeedSequence(seed).spawn(4)``: ν^φ, ν^q, w_q and the channel, drawn whole per mission), so
   the losses, noises and the instance are the mission's own whatever else is in the batch;
 * vehicles, sensors and channel follow the same element-wise arithmetic;
 * the filter (:class:`recorders.estimators.NetworkedKalmanFilter`, the Joseph-form time-varying
-  Kalman filter with correlated noise, per-vehicle dropouts and the Garone prior) is evaluated
-  with the same operations in the same order, each matrix product a stacked ``matmul`` whose
-  per-mission product is the same BLAS call as the single mission's (so it does not depend on
-  the batch size), the innovation solve one LAPACK ``dposv`` per mission, per-vehicle losses as
-  masks (a lost row is a zero row of ``H``, a unit diagonal of ``R``, a zero innovation), not
-  branches. A mission flown under losses or with the Garone prior therefore gives bit for bit the
-  numbers of :func:`~recorders.mission.run_mission`.
+  Kalman filter with correlated noise, per-vehicle dropouts and the Garone prior) is the same
+  update, per-vehicle losses as masks (a lost row is a zero row of ``H``, a unit diagonal of
+  ``R``, a zero innovation), not branches.
+
+Two arithmetics. By default (``exact=False``) the batch groups the filter's sums for speed:
+every product with a matrix the batch shares (``H``, ``A_C``, ``R``, ``S``, the feedback and
+input matrices) is one matrix product over the stacked missions' rows, the innovation
+covariances of the missions with their own covariance are inverted together
+(``numpy.linalg.inv`` on the ``(k, m, m)`` stack, after a stacked Cholesky factorisation as the
+positive-definiteness check), and lossless missions apply one shared gain (below). The numbers
+equal :func:`~recorders.mission.run_mission`'s to round-off (relative ≲ T·n·κ(Σ)·ε;
+tests/test_batch.py checks every controller and channel against that bound) and, because a
+stacked product computes each mission's rows with the same kernel in the same order (row counts
+padded to a multiple of 8, see :func:`_rows`), they do not depend on the batch size or on the
+other missions of the batch. ``exact=True`` evaluates the single filter's operations in its
+order instead — each product a stacked ``matmul`` whose per-mission product is the single
+mission's BLAS call, the innovation solve one LAPACK ``dposv`` per mission — and gives
+:func:`~recorders.mission.run_mission`'s numbers (and :class:`~recorders.recorder.MissionRecorder`'s
+log bytes) bit for bit, at about half the speed.
 
 One shortcut keeps lossless missions cheap: while a mission has lost no measurement and its
 filter assumes the sent command is applied (NC, PC, and any step of a lossy channel before the
 first loss), its covariance recursion does not depend on its data, so it is the same matrix
 ``P(t)`` for every such mission of the batch. That recursion is computed once per step, by the
-single mission's own operations; each mission still makes the single filter's one solve
-``Σ⁻¹ [ε, (M; Y)ᵀ]`` (one ``dposv``, whose ``(M; Y)`` columns are the same for every mission:
-same matrices, same right-hand-side position) and its own ``x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε)``, so
-these missions too give :func:`~recorders.mission.run_mission`'s numbers bit for bit, whatever
-the batch. ``share_covariance="regroup"`` goes one step further and applies the shared gain,
-``(M Σ⁻¹) ε``: one solve per step for the batch, and results equal to round-off only
-(relative ~1e-13), still independent of the batch. A mission leaves the shared covariance at its
-first loss, by its own history only.
+single mission's own operations. By default the shared gain ``(M; Y) Σ⁻¹`` (one solve per step
+for the batch) is applied to every mission's innovation; with ``exact=True`` each mission makes
+the single filter's own solve ``Σ⁻¹ [ε, (M; Y)ᵀ]`` and its own ``x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε)``.
+A mission leaves the shared covariance at its first loss, by its own history only.
 
 Batch size and memory. A batch holds, per mission, its pre-drawn streams and outputs (about
 ``14 · T · N`` floats: 160 kB for the chained mass) and, for missions off the shared covariance,
@@ -51,7 +59,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack
@@ -225,13 +233,25 @@ class _Measure:
 # the filter and controller, batched
 
 
+def _rows(x: np.ndarray, wt: np.ndarray) -> np.ndarray:
+    """``x @ wt`` for a stack of rows ``x`` (M, K), each row's result independent of M and of
+    the other rows. A matrix product computes a row with the same kernel, hence the same sums,
+    wherever it sits when M is a multiple of 8 (OpenBLAS's kernels handle an odd remainder
+    row differently), so M is padded to one; tests/test_batch.py checks the consequence (the
+    same numbers whatever the batch size)."""
+    r = -x.shape[0] % 8
+    if r:
+        return (np.concatenate([x, np.zeros((r, x.shape[1]))]) @ wt)[: x.shape[0]]
+    return x @ wt
+
+
 class _BatchFilter:
     """:class:`~recorders.estimators.NetworkedKalmanFilter` and the LQG feedback of
     :class:`~recorders.controllers.ControllerRuntime` for B missions (see the module docstring)."""
 
     def __init__(
         self, design: ControllerDesign, G: np.ndarray, n_missions: int, *, share: bool = True,
-        regroup: bool = False,
+        exact: bool = False,
     ) -> None:
         sysm = design.system
         self.design = design
@@ -278,12 +298,19 @@ class _BatchFilter:
         self.x = np.zeros((n_missions, n))
         # covariance: shared by the missions in `shared` (lossless so far, applied control)
         self.can_share = share and self.control == "applied"
-        self.regroup = bool(regroup)
+        self.exact = bool(exact)
         self.shared = np.full(n_missions, self.can_share)
         self.P_shared = P0.copy()
         self.P = np.empty((n_missions, n, n))
         self.P[:] = P0
         self._rhs = np.empty((m, 1 + n + p), order="F")
+
+    def _mv(self, mat: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``mat @ x[b]`` for every mission: one product per mission when ``exact`` (the
+        single filter's own matrix-vector products), else one for the stack (:func:`_rows`)."""
+        if self.exact:
+            return np.matmul(mat, x[:, :, None])[:, :, 0]
+        return _rows(x, mat.T)
 
     def _set_gradient(self, g: np.ndarray) -> None:
         if np.array_equal(g, self._Gcur):
@@ -309,6 +336,70 @@ class _BatchFilter:
             )
         return sol.T
 
+    def _own_step(
+        self, idx: np.ndarray, rows: np.ndarray, innov: np.ndarray, x: np.ndarray, t: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The update of the missions ``idx`` that keep their own covariance, batched.
+
+        The single filter's Joseph-form update with the lost rows masked out, rewritten so
+        that every product with a matrix the batch shares (``H``, ``A_C``, ``R``, ``S``) is
+        one matrix product over the stacked missions, and per mission only what is its own:
+        with ``D = diag(a)`` the delivered rows, ``Σ = D (H P Hᵀ + R) D + (I − D)``,
+        ``(M; Y) = (A_C P Hᵀ + S_z) D``, the gain ``(M; Y) Σ⁻¹`` (zero on lost rows), and
+        ``P⁰ = F P Fᵀ + Q + (K R − S) Kᵀ − K Sᵀ``, ``F = A − K H`` (``K D = K``: the same
+        terms as the single filter's ``K R_D Kᵀ − K S_Dᵀ − S_D Kᵀ``). Each mission's numbers
+        therefore equal :func:`~recorders.mission.run_mission`'s to round-off (regrouped
+        sums, an explicit ``Σ⁻¹``), and do not depend on which missions share the batch: a
+        stacked product computes each mission's rows with the same kernel in the same order.
+
+        Returns ``(A_C x̂⁻ + (M; Y) Σ⁻¹ ε, the p̂ variance, P⁰)`` of these missions.
+        """
+        n, m, p = self.n, self.m, self.p
+        H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
+        k = idx.size
+        a = rows.astype(float)
+        P = self.P[idx]  # (k, n, n), a copy
+        Pf = P.reshape(k * n, n)
+        # H P (P is symmetric): the stacked missions' rows times the shared Hᵀ, then A_Cᵀ
+        HP = np.ascontiguousarray(_rows(Pf, H.T).reshape(k, n, m).transpose(0, 2, 1))
+        HPf = HP.reshape(k * m, n)
+        sigma = _rows(HPf, H.T).reshape(k, m, m)
+        sigma += R
+        MYT = _rows(HPf, AC.T).reshape(k, m, n + p)  # (A_C P Hᵀ)ᵀ
+        MYT += Sz.T
+        sigma *= a[:, :, None] * a[:, None, :]
+        sigma.reshape(k, m * m)[:, :: m + 1] += 1.0 - a
+        MYT *= a[:, :, None]
+        try:
+            np.linalg.cholesky(sigma)  # the single filter's positive-definiteness check
+        except np.linalg.LinAlgError:
+            raise PursuitError(
+                f"estimator step {t}: the innovation covariance Σ is not positive definite "
+                f"(Cholesky failed); check R_phi, R_q and the model noise"
+            ) from None
+        gainT = np.matmul(np.linalg.inv(sigma), MYT)  # Σ⁻¹ (M; Y)ᵀ = ((M; Y) Σ⁻¹)ᵀ
+        inn = np.where(rows, innov, 0.0)
+        pred = _rows(x, AC.T)
+        pred += np.matmul(inn[:, None, :], gainT)[:, 0, :]
+        KT = gainT[:, :, :n]  # (k, m, n)
+        K = np.ascontiguousarray(KT.transpose(0, 2, 1))
+        Kf = K.reshape(k * n, m)
+        F = self._A - _rows(Kf, H).reshape(k, n, n)
+        FT = np.ascontiguousarray(F.transpose(0, 2, 1))
+        P0 = np.matmul(np.matmul(F, P), FT)
+        P0 += self._Q
+        V = _rows(Kf, R).reshape(k, n, m)
+        V -= Sz[:n]
+        P0 += np.matmul(V, KT)
+        P0 -= _rows(Kf, Sz[:n].T).reshape(k, n, n)
+        P0 += P0.transpose(0, 2, 1)
+        P0 *= 0.5
+        v = (_rows(Pf, self._Cy.T).reshape(k, n, p) * self._Cy.T).sum(axis=1)  # diag(Cy P Cyᵀ)
+        v += self._rv_diag
+        v -= (MYT[:, :, n:] * gainT[:, :, n:]).sum(axis=1)  # diag(Y Σ⁻¹ Yᵀ)
+        np.maximum(v, 0.0, out=v)
+        return pred, v, P0
+
     def step(
         self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -323,7 +414,7 @@ class _BatchFilter:
             self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
         H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
         x = self.x
-        innov = z - np.matmul(H, x[:, :, None])[:, :, 0]
+        innov = z - self._mv(H, x)
         x0 = np.empty((nb, n))
         p_hat = np.empty((nb, p))
         var = np.empty((nb, p))
@@ -344,11 +435,11 @@ class _BatchFilter:
             MY += Sz
             idx = np.flatnonzero(sh)
             xs = x[idx]
-            pred = np.matmul(AC, xs[:, :, None])[:, :, 0]
-            if self.regroup:
+            pred = self._mv(AC, xs)
+            if not self.exact:  # the shared gain (M; Y) Σ⁻¹, applied to every innovation
                 solT = self._solve(sigma, np.zeros(m), MY.T, t)
                 gain = solT[1:]  # (M; Y) Σ⁻¹
-                pred += np.matmul(gain, innov[idx][:, :, None])[:, :, 0]
+                pred += _rows(innov[idx], gain.T)
             else:
                 # each mission's own solve Σ⁻¹ [ε, (M; Y)ᵀ] (the single filter's one dposv):
                 # its (M; Y) columns are the same for every mission (same Σ, same right-hand
@@ -378,7 +469,14 @@ class _BatchFilter:
             var[idx] = v
             # applied control: x⁻ = x̂⁰ + B u (below); P⁻ = ½ (P⁰ + P⁰ᵀ)
             self.P_shared = 0.5 * (P0 + P0.T)
-        if own.any():
+        if own.any() and not self.exact:
+            idx = np.flatnonzero(own)
+            pred, v, P0 = self._own_step(idx, rows[idx], innov[idx], x[idx], t)
+            x0[idx] = pred[:, :n]
+            p_hat[idx] = pred[:, n:]
+            var[idx] = v
+            self._P0_own = (idx, P0)
+        elif own.any():
             idx = np.flatnonzero(own)
             a = rows[idx].astype(float)
             P = self.P[idx]
@@ -421,27 +519,27 @@ class _BatchFilter:
             var[idx] = v
             self._P0_own = (idx, P0)
         # feedback u = −K_pred x̂⁰, saturated
-        u = np.matmul(self._K, x0[:, :, None])[:, :, 0]
+        u = self._mv(self._K, x0)
         np.negative(u, out=u)
         if self._umax is not None:
             np.clip(u, -self._umax, self._umax, out=u)
         # time update (prior for the next step)
         Bm = self._B
         if self.control == "applied":
-            self.x = x0 + np.matmul(Bm, u[:, :, None])[:, :, 0]
+            self.x = x0 + self._mv(Bm, u)
             if own.any():
                 idx, P0 = self._P0_own
                 self.P[idx] = 0.5 * (P0 + P0.transpose(0, 2, 1))
         elif self.control == "all-or-none":
             al = self.alpha
-            bu = np.matmul(Bm, u[:, :, None])[:, :, 0]
+            bu = self._mv(Bm, u)
             self.x = x0 + al * bu
             idx, P0 = self._P0_own
             Pn = P0 + (al * (1.0 - al)) * (bu[idx][:, :, None] * bu[idx][:, None, :])
             self.P[idx] = 0.5 * (Pn + Pn.transpose(0, 2, 1))
         else:
             au = self.alpha * u
-            self.x = x0 + np.matmul(Bm, au[:, :, None])[:, :, 0]
+            self.x = x0 + self._mv(Bm, au)
             idx, P0 = self._P0_own
             w = self.alpha_var * u[idx] * u[idx]
             Pn = P0 + np.matmul(Bm[None, :, :] * w[:, None, :], self._BT)
@@ -526,7 +624,8 @@ def _fly_batch(
     configs: Sequence[dict[str, Any]],
     sink: Any,
     record_field: bool,
-    share_covariance: bool | Literal["regroup"] = True,
+    share_covariance: bool = True,
+    exact: bool = False,
 ) -> list[MissionResult]:
     nb = len(scenarios)
     sc0 = scenarios[0]
@@ -563,8 +662,7 @@ def _fly_batch(
     truth = np.stack([s.truth_p_tilde for s in scenarios], axis=1)  # (T, B, N)
     level = np.array([s.level for s in scenarios])[:, None]  # (B, 1)
     measure = _Measure([s.measure for s in scenarios])
-    filt = _BatchFilter(design, sc0.G, nb, share=bool(share_covariance),
-                        regroup=share_covariance == "regroup")
+    filt = _BatchFilter(design, sc0.G, nb, share=bool(share_covariance), exact=exact)
 
     q_tilde = np.empty((t_steps, nb, n))
     vehicle_xy = np.empty((t_steps, nb, n, 2))
@@ -667,7 +765,8 @@ def run_batch(
     specs: Sequence[MissionSpec],
     *,
     batch_size: int | None = None,
-    share_covariance: bool | Literal["regroup"] = True,
+    share_covariance: bool = True,
+    exact: bool = False,
 ) -> list[MissionResult]:
     """Fly missions of one design, batched; the same results as one
     :func:`~recorders.mission.run_mission` per mission (see the module docstring).
@@ -684,11 +783,13 @@ def run_batch(
     batch_size : int, optional
         Missions advanced together (default: :func:`batch_size_for`). The results do not
         depend on it.
-    share_covariance : bool or "regroup"
-        ``True``: lossless missions share one covariance recursion, bit for bit as
-        ``run_mission`` (see the module docstring); ``False``: every mission has its own
-        (the same numbers, slower); ``"regroup"``: the shared gain product too (fastest,
-        round-off equal only).
+    share_covariance : bool
+        ``True``: lossless missions share one covariance recursion (see the module
+        docstring); ``False``: every mission keeps its own (the same numbers to round-off,
+        slower).
+    exact : bool
+        ``False`` (default): the batched arithmetic, ``run_mission``'s numbers to round-off;
+        ``True``: ``run_mission``'s operations in its order, its numbers bit for bit (slower).
 
     Returns
     -------
@@ -704,7 +805,7 @@ def run_batch(
     for group in _groups(scenarios, size):
         res = _fly_batch(
             [scenarios[i] for i in group], design, [draws[i] for i in group],
-            [configs[i] for i in group], None, False, share_covariance,
+            [configs[i] for i in group], None, False, share_covariance, exact,
         )
         for i, r in zip(group, res):
             results[i] = r
@@ -724,7 +825,8 @@ def record_batch(
     batch_size: int | None = None,
     compression: str = "zstd",
     flush_every: int = 1,
-    share_covariance: bool | Literal["regroup"] = True,
+    share_covariance: bool = True,
+    exact: bool = False,
     keep_results: bool = False,
     error_text: Callable[[BaseException], str] | None = None,
 ) -> list[BatchOutcome]:
@@ -752,11 +854,13 @@ def record_batch(
         Missions per batch (default :func:`batch_size_for`); the logs do not depend on it.
     compression, flush_every
         See :class:`recorders.batch_recorder.BatchRecorder`.
-    share_covariance : bool or "regroup"
-        ``True``: lossless missions share one covariance recursion, bit for bit as
-        ``run_mission`` (see the module docstring); ``False``: every mission has its own
-        (the same numbers, slower); ``"regroup"``: the shared gain product too (fastest,
-        round-off equal only). With ``True`` or ``False`` the logs are those of
+    share_covariance : bool
+        ``True``: lossless missions share one covariance recursion (see the module
+        docstring); ``False``: every mission keeps its own (the same numbers to round-off,
+        slower).
+    exact : bool
+        ``False`` (default): the batched arithmetic, ``run_mission``'s numbers to round-off;
+        ``True``: ``run_mission``'s operations in its order, its numbers bit for bit (slower). With ``True`` or ``False`` the logs are those of
         :func:`recorders.campaign.record_mission`, byte for byte.
     keep_results : bool
         Return each mission's :class:`~recorders.mission.MissionResult` in its outcome.
@@ -797,7 +901,7 @@ def record_batch(
         rec.open()
         try:
             res = _fly_batch(scs, design, [draws[i] for i in group],
-                             [configs[i] for i in group], rec, field, share_covariance)
+                             [configs[i] for i in group], rec, field, share_covariance, exact)
         except BaseException as exc:
             try:
                 rec.close(error=_error_text(exc))

@@ -539,9 +539,9 @@ class Campaign:
         The tasks are grouped by design (controller and noise level) and each group is flown
         by the batched engine (:func:`recorders.batch.record_batch`: ``batch_size`` missions
         advance together; ``None`` picks it from a memory budget,
-        :func:`recorders.batch.batch_size_for`); lossless missions share one covariance
-        recursion and still make their own solves, so every log is byte for byte the one
-        :meth:`record` writes, whatever the batch size. Each log is written to its temporary
+        :func:`recorders.batch.batch_size_for`) with its batched arithmetic: every log holds
+        what :meth:`record` writes (configuration, attachment, status, messages), its numbers
+        to round-off, and is the same bytes whatever the batch size and worker count. Each log is written to its temporary
         name and renamed into place, as :func:`record_mission` does. A batch that raises is flown again mission by mission, so
         a mission that raises is reported ``failed`` (its log says why) and never stops the
         others; a failure of the environment (disk full, a file-size limit) stops the chunk,

@@ -2,8 +2,9 @@
 
 The reference is today's one-at-a-time engine, :func:`recorders.mission.run_mission`, and its
 :class:`~recorders.recorder.MissionRecorder` logs: a batched mission must give the same numbers
-(bit for bit when it keeps its own covariance, to round-off when lossless missions share one)
-and the same log bytes, whatever the batch size. Closed forms: the shared covariance of a
+— bit for bit and the same log bytes with ``exact=True`` (the single engine's operations), to
+round-off with the default batched arithmetic (a bound from the innovation covariance's
+condition number) — and, either way, the same numbers and log bytes whatever the batch size. Closed forms: the shared covariance of a
 lossless batch converges to the filter DARE solution (scipy, on the design's matrices), and the
 delivered fractions of a batch's channels match β_j, α_j within binomial bounds.
 """
@@ -54,10 +55,27 @@ OWN = {"all-or-none", "mixed-loss"}
 SEEDS = [3, 17, 5, 99, 41]
 FIELDS = ("p_tilde_hat", "p_tilde_std", "q_tilde", "vehicle_xy", "z_phi", "z_q",
           "u_commanded", "u_applied")
-#: round-off bound for missions sharing a covariance: one product is regrouped per step
-#: (M (Σ⁻¹ ε) vs (M Σ⁻¹) ε), a few ulp, carried by a stable closed loop over T = 60 steps;
-#: 1e-10 is 10⁵ ulp of these O(1) values and far below any modelling difference.
-RTOL = ATOL = 1e-10
+
+
+def _roundoff(design):
+    """Relative bound on the batched arithmetic's difference from the single engine's.
+
+    Both evaluate one Kalman step with backward-stable products and solves whose sums are
+    grouped differently (stacked products, ``(M Σ⁻¹) ε`` for ``M (Σ⁻¹ ε)``, an explicit
+    ``Σ⁻¹``): relative error ≤ c·n·κ(Σ)·ε per step (n states, Σ the innovation covariance of
+    the design's stationary prior, κ its 2-norm condition number, ε the machine epsilon),
+    carried over the T steps by a stable closed loop, so T·n·κ·ε with c = 1.
+    """
+    s = design.system
+    p0 = s.stationary_prior()
+    kappa = float(np.linalg.cond(s.H @ p0 @ s.H.T + s.R))
+    return T * s.n_states * kappa * np.finfo(float).eps
+
+
+def _close(got, want, tol, msg=""):
+    """``got`` equals ``want`` to relative ``tol`` of the field's scale."""
+    scale = float(np.max(np.abs(want))) if want.size else 0.0
+    np.testing.assert_allclose(got, want, rtol=tol, atol=tol * scale, err_msg=msg)
 
 
 @pytest.fixture(scope="module")
@@ -93,39 +111,40 @@ _single = single_threaded_blas(run_mission)  # as sweep workers run it (one BLAS
 @pytest.mark.parametrize("name, channel", PAIRS)
 def test_batch_equals_run_mission_for_every_controller_and_channel(sc, name, channel):
     d = _design(sc, name)
+    tol = _roundoff(d)
+    assert tol < 1e-6  # a meaningful bound: far below any modelling difference
     single = [_single(sc, d, _spec(sc, channel, s)) for s in SEEDS]
-    own = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
-                    share_covariance=False)
-    shared = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3)
-    regroup = run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
-                        share_covariance="regroup")
-    for a, b, c, r in zip(single, own, shared, regroup):
-        assert b.config == a.config
-        for f in ("p_tilde", "sensor_delivered", "command_delivered"):
-            np.testing.assert_array_equal(getattr(b, f), getattr(a, f))
-            np.testing.assert_array_equal(getattr(c, f), getattr(a, f))
-        for f in FIELDS:  # own or shared covariance: the single mission's numbers, bit for bit
-            np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
-            np.testing.assert_array_equal(getattr(c, f), getattr(a, f), err_msg=f)
-            if name in OWN or (channel == "IL" and not a.sensor_delivered[0].all()):
-                np.testing.assert_array_equal(getattr(r, f), getattr(a, f), err_msg=f)
-            else:  # the regrouped gain product: round-off
-                np.testing.assert_allclose(getattr(r, f), getattr(a, f), rtol=RTOL, atol=ATOL,
-                                           err_msg=f)
-        assert r.estimation_rms == pytest.approx(a.estimation_rms, rel=RTOL)
+    runs = {
+        (share, exact): run_batch([sc] * 5, d, _specs(sc, channel, SEEDS), batch_size=3,
+                                  share_covariance=share, exact=exact)
+        for share in (True, False) for exact in (True, False)
+    }
+    for i, a in enumerate(single):
+        for (share, exact), res in runs.items():
+            b = res[i]
+            assert b.config == a.config
+            for f in ("p_tilde", "sensor_delivered", "command_delivered"):
+                np.testing.assert_array_equal(getattr(b, f), getattr(a, f))
+            for f in FIELDS:
+                if exact:  # the single engine's operations: its numbers, bit for bit
+                    np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+                else:  # the batched arithmetic: round-off
+                    _close(getattr(b, f), getattr(a, f), tol, f"{f} share={share}")
+            assert b.estimation_rms == pytest.approx(a.estimation_rms, rel=tol)
 
 
 @pytest.mark.parametrize("name, channel", [("lower-bound", "PC"), ("naive", "GE"),
                                            ("mixed-loss", "IL")])
 def test_results_do_not_depend_on_batch_size(sc, name, channel):
     d = _design(sc, name)
-    seeds = list(range(8))
-    runs = [run_batch([sc] * 8, d, _specs(sc, channel, seeds), batch_size=bs)
-            for bs in (1, 3, 8)]
-    for other in runs[1:]:
-        for a, b in zip(runs[0], other):
-            for f in FIELDS:
-                np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
+    seeds = list(range(13))  # batches of 1, 5 and 13: stacked products of odd row counts
+    for share, sizes in ((True, (1, 5, 13)), (False, (1, 4, 13))):
+        runs = [run_batch([sc] * 13, d, _specs(sc, channel, seeds), batch_size=bs,
+                          share_covariance=share) for bs in sizes]
+        for other in runs[1:]:
+            for a, b in zip(runs[0], other):
+                for f in FIELDS:
+                    np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
 
 
 def _single_log(path, sc, d, spec, att, extra_config=None):
@@ -150,25 +169,25 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
     att = _att(sc, d, _spec(sc, channel, seeds[0]))
     for s in seeds:
         _single_log(tmp_path / f"single-{s}.mcap", sc, d, _spec(sc, channel, s), att)
+    modes = {"exact": dict(exact=True), "exact-own": dict(exact=True, share_covariance=False),
+             "fast": {}}
     for bs in (1, 3, 8):
-        for share in (True, False, "regroup"):
-            ms = [BatchMission(sc, _spec(sc, channel, s), tmp_path / f"b{bs}-{share}-{s}.mcap")
+        for mode, kw in modes.items():
+            ms = [BatchMission(sc, _spec(sc, channel, s), tmp_path / f"b{bs}-{mode}-{s}.mcap")
                   for s in seeds]
-            out = record_batch(ms, d, attachments=att, batch_size=bs, record_field=True,
-                               share_covariance=share)
+            out = record_batch(ms, d, attachments=att, batch_size=bs, record_field=True, **kw)
             assert [o.status for o in out] == ["complete"] * 3
+    tol = _roundoff(d)
     for s in seeds:
         single = (tmp_path / f"single-{s}.mcap").read_bytes()
-        regrouped = (tmp_path / f"b1-regroup-{s}.mcap").read_bytes()
+        fast = (tmp_path / f"b1-fast-{s}.mcap").read_bytes()
         for bs in (1, 3, 8):  # byte-identical whatever the batch size
-            assert (tmp_path / f"b{bs}-True-{s}.mcap").read_bytes() == single
-            assert (tmp_path / f"b{bs}-False-{s}.mcap").read_bytes() == single
-            assert (tmp_path / f"b{bs}-regroup-{s}.mcap").read_bytes() == regrouped
-        if name in ("naive", "mixed-loss"):  # lossy from step 0: never shared
-            assert regrouped == single
-        # the regrouped gain: configuration, attachment, status equal; messages to round-off
+            assert (tmp_path / f"b{bs}-exact-{s}.mcap").read_bytes() == single
+            assert (tmp_path / f"b{bs}-exact-own-{s}.mcap").read_bytes() == single
+            assert (tmp_path / f"b{bs}-fast-{s}.mcap").read_bytes() == fast
+        # the batched arithmetic: configuration, attachment, status equal; messages to round-off
         a = open_log(tmp_path / f"single-{s}.mcap")
-        b = open_log(tmp_path / f"b3-regroup-{s}.mcap")
+        b = open_log(tmp_path / f"b3-fast-{s}.mcap")
         assert b.config == a.config and b.status == a.status == "complete"
         assert b.steps_recorded == a.steps_recorded == T
         assert sorted(b.model) == sorted(a.model)
@@ -177,16 +196,19 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
         for topic in schema.REQUIRED_TOPICS + schema.OPTIONAL_TOPICS:
             for f in schema.TOPICS[topic].field_names:
                 x, y = a[topic][f].values, b[topic][f].values
-                if x.dtype == bool:
-                    np.testing.assert_array_equal(y, x)
+                if x.dtype == bool or topic.startswith("/frontal_points/"
+                                                     ) and topic != "/frontal_points/estimate":
+                    np.testing.assert_array_equal(y, x, err_msg=f"{topic} {f}")
                 else:
-                    np.testing.assert_allclose(y, x, rtol=RTOL, atol=ATOL)
+                    _close(y, x, tol, f"{topic} {f}")
 
 
 def test_shared_covariance_converges_to_the_filter_dare(sc):
-    """Lossless missions share P(t); its p̃ variance tends to the DARE's (scipy, independent)."""
+    """Lossless missions share P(t); its p̃ variance tends to the DARE's (scipy, independent),
+    as does each mission's own covariance in the batched update (``share_covariance=False``)."""
     d = _design(sc, "lower-bound")
     res = run_batch([sc] * 3, d, _specs(sc, "PC", [1, 2, 3]))
+    own = run_batch([sc] * 3, d, _specs(sc, "PC", [1, 2, 3]), share_covariance=False)
     sysm = d.system
     # the runtime uses G[t]; this scenario's G is constant, so the DARE at that G is the limit
     s2 = sysm.with_gradient(sc.G[0])
@@ -197,6 +219,8 @@ def test_shared_covariance_converges_to_the_filter_dare(sc):
     for r in res:  # the filter starts at the stationary prior; after T = 60 steps, converged
         np.testing.assert_allclose(r.p_tilde_std[-1], np.sqrt(var), rtol=1e-8)
         np.testing.assert_array_equal(r.p_tilde_std, res[0].p_tilde_std)  # one shared P(t)
+    for r in own:
+        np.testing.assert_allclose(r.p_tilde_std[-1], np.sqrt(var), rtol=1e-8)
 
 
 def test_delivered_fractions_match_alpha_and_beta(sc):
@@ -238,7 +262,7 @@ def test_a_failing_mission_fails_alone(sc, tmp_path):
     bad = Scenario(**{**sc.__dict__, "measure": broken, "instance": 8})
     ms = [BatchMission(s, _spec(sc, "IL", seed), tmp_path / f"m{i}.mcap")
           for i, (s, seed) in enumerate([(sc, 1), (bad, 2), (sc, 3)])]
-    out = record_batch(ms, d, batch_size=3)
+    out = record_batch(ms, d, batch_size=3, exact=True)
     assert [o.status for o in out] == ["complete", "failed", "complete"]
     assert "sensor fault at step 10" in out[1].error
     log = open_log(tmp_path / "m1.mcap")
@@ -359,8 +383,9 @@ def test_heterogeneous_fleet_batched_equals_run_mission(sc, tmp_path, name, chan
     seeds = [2, 9, 4]
     specs = _specs(sc, channel, seeds, r_phi_multipliers=m)
     single = [_single(sc, d, sp) for sp in specs]
-    own = run_batch([sc] * 3, d, specs, batch_size=2, share_covariance=False)
-    plain = run_batch([sc] * 3, d, _specs(sc, channel, seeds), share_covariance=False)
+    own = run_batch([sc] * 3, d, specs, batch_size=2, share_covariance=False, exact=True)
+    plain = run_batch([sc] * 3, d, _specs(sc, channel, seeds), share_covariance=False,
+                      exact=True)
     for a, b, c in zip(single, own, plain):
         assert b.config == a.config
         for f in FIELDS:
@@ -377,7 +402,7 @@ def test_heterogeneous_fleet_batched_equals_run_mission(sc, tmp_path, name, chan
         _single_log(tmp_path / f"single-{i}.mcap", sc, d, sp, att)
     out = record_batch([BatchMission(sc, sp, tmp_path / f"b-{i}.mcap")
                         for i, sp in enumerate(specs)], d, attachments=att, record_field=True,
-                       batch_size=3, share_covariance=False)
+                       batch_size=3, share_covariance=False, exact=True)
     assert [o.status for o in out] == ["complete"] * 3
     for i in range(3):
         assert (tmp_path / f"b-{i}.mcap").read_bytes() == (tmp_path / f"single-{i}.mcap").read_bytes()
@@ -397,7 +422,7 @@ def test_v2_log_times_start_at_start_time(sc, tmp_path):
     cfgs = [{**mission_config(sc, d, sp), **origin} for sp in specs]
     out = record_batch([BatchMission(sc, sp, tmp_path / f"b{i}.mcap", cfg)
                         for i, (sp, cfg) in enumerate(zip(specs, cfgs))], d, batch_size=2,
-                       record_field=True)
+                       record_field=True, exact=True)
     assert [o.status for o in out] == ["complete"] * 2
     epoch = datetime(1970, 1, 1, tzinfo=timezone.utc)
     start = datetime(2014, 6, 1, 4, 30, tzinfo=timezone.utc)
@@ -447,8 +472,9 @@ def _stats(folder):
 
 @pytest.fixture(scope="module")
 def campaign_ref(tmp_path_factory):
-    """A tiny recipe, its own scenario cache, and the one-at-a-time reference: every task
-    recorded by Campaign.record (run_mission + MissionRecorder), one BLAS thread as a worker."""
+    """A tiny recipe, its own scenario cache, the one-at-a-time logs (``single``: every task
+    recorded by Campaign.record, run_mission + MissionRecorder) and the batched reference
+    (Campaign.run_tasks, batches of one), one BLAS thread as a worker."""
     from recorders import recipes
     from recorders.campaign import Campaign
 
@@ -460,19 +486,47 @@ def campaign_ref(tmp_path_factory):
         camp = Campaign(recipes.load_recipe(str(path)))
         assert len(camp.tasks) == N_CAMPAIGN
         ref = root / "reference"
+        one = root / "single"
 
         @single_threaded_blas
         def record_all():
             for t in camp.tasks:
-                camp.record(t, ref)
+                camp.record(t, one)
+            outcomes = camp.run_tasks(camp.tasks, ref, batch_size=1)
+            assert [o.status for o in outcomes] == ["complete"] * N_CAMPAIGN
 
         record_all()
-        yield {"recipe": path, "reference": ref, "root": root, "tasks": camp.tasks}
+        yield {"recipe": path, "reference": ref, "single": one, "root": root,
+               "tasks": camp.tasks, "campaign": camp}
+
+
+def test_batched_campaign_logs_are_the_one_at_a_time_logs_to_round_off(campaign_ref):
+    """Every batched log holds the one-at-a-time log's configuration, attachment, status and
+    messages; the numbers agree to the round-off bound of their design (``_roundoff``)."""
+    camp = campaign_ref["campaign"]
+    for t in campaign_ref["tasks"]:
+        a = open_log(campaign_ref["single"] / t.filename)
+        b = open_log(campaign_ref["reference"] / t.filename)
+        assert b.config == a.config and b.status == a.status == "complete"
+        assert b.steps_recorded == a.steps_recorded
+        assert sorted(b.model) == sorted(a.model)
+        for k in a.model:
+            np.testing.assert_array_equal(b.model[k], a.model[k])
+        tol = _roundoff(camp.design(t.controller, t.r_phi_scaled))
+        assert tol < 1e-6  # meaningful: far below any modelling difference
+        for topic in schema.REQUIRED_TOPICS:
+            for f in schema.TOPICS[topic].field_names:
+                x, y = a[topic][f].values, b[topic][f].values
+                if x.dtype == bool or (topic.startswith("/frontal_points/")
+                                       and topic != "/frontal_points/estimate"):
+                    np.testing.assert_array_equal(y, x, err_msg=f"{t.filename} {topic} {f}")
+                else:
+                    _close(y, x, tol, f"{t.filename} {topic} {f}")
 
 
 def test_sweep_logs_are_identical_whatever_the_batch_size_and_worker_count(campaign_ref, tmp_path):
     """(1 worker, batch 1), (2 workers, batch 64) and a Dask LocalCluster of worker processes
-    (adaptive batch): every log is the one-at-a-time reference's, byte for byte."""
+    (adaptive batch): every log is the batched reference's (batches of one), byte for byte."""
     import distributed
 
     from recorders.sweep import run_sweep
