@@ -15,22 +15,29 @@ message is one ``bytes.join`` of a fixed template ``{"step":t,"name":[row],...}`
 order of :mod:`pursuit_replay.schema`). The reference topic, identical across a batch that
 shares its reference FPs, is encoded once per step for all missions.
 
-Crash safety is the recorder's: with ``flush_every=1`` (default) each step ends with one chunk
-per log pushed to the operating system, so a SIGKILL loses at most the step being written, in
-every log of the batch. ``flush_every=2`` halves the chunk and compression work and loses at
-most the last 2 steps. ``compression`` ``"zstd"`` (default, mcap's level 3, the bytes of a single
-mission's log), ``"lz4"`` (needs the ``lz4`` package; readers too) or ``"none"``.
+Column-wise framing. With one chunk per step (``flush_every=1``, the default) the MCAP records
+of a step are framed for the whole batch at once (:class:`_BatchChunks`): the Message heads,
+Chunk heads, Message and Chunk indexes of the B logs are NumPy structured arrays filled in one
+pass, each log's chunk body is one ``bytes.join`` and reaches its file by one ``os.write``. The
+bytes are those of :class:`MissionRecorder`'s writer (tests/test_batch.py compares them).
+
+Crash safety is the recorder's: with ``flush_every=1`` each step ends with one chunk per log
+handed to the operating system, so a SIGKILL loses at most the step being written, in every
+log of the batch. ``flush_every=2`` halves the chunk and compression work and loses at most the
+last 2 steps (the writers' general path). ``compression`` ``"zstd"`` (default, at
+:data:`recorders.recorder.ZSTD_LEVEL`, the bytes of a single mission's log), ``"lz4"`` (needs
+the ``lz4`` package; readers too) or ``"none"``.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
-from typing import Any
-
 import struct
 import threading
 import zlib
+from collections.abc import Mapping, Sequence
+from itertools import islice, repeat
+from typing import Any
 
 import numpy as np
 import orjson
@@ -68,16 +75,19 @@ _OP_CHUNK_INDEX = int(Opcode.CHUNK_INDEX)
 _LOCAL = threading.local()
 
 
-def _shared_zstd() -> Any:
-    """One zstd level-3 compressor per thread for every log it writes: ``compress`` starts each
+def _shared_zstd(level: int) -> Any:
+    """One zstd compressor per level and thread for every log it writes: ``compress`` starts each
     frame afresh (the same bytes as a compressor of one's own), and one context instead of one
     per log keeps a batch's compression in cache (B contexts of ~1 MB each thrash it). Per
     thread, because a compressor is not thread-safe (a Dask worker runs chunks in threads)."""
-    compress = getattr(_LOCAL, "zstd", None)
+    cache = getattr(_LOCAL, "zstd", None)
+    if cache is None:
+        cache = _LOCAL.zstd = {}
+    compress = cache.get(level)
     if compress is None:
         import zstandard
 
-        compress = _LOCAL.zstd = zstandard.ZstdCompressor(level=3).compress
+        compress = cache[level] = zstandard.ZstdCompressor(level=level).compress
     return compress
 
 
@@ -89,7 +99,7 @@ class _StepWriter(Writer):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         if self._compression == "zstd":
-            self._compress = _shared_zstd()
+            self._compress = _shared_zstd(self._zstd_level)
         self._fast_layout = (self._use_chunking and self._message_indexes
                              and self._chunk_indexes)
         self._step_packers: dict[int, tuple[Any, Any]] = {}
@@ -166,6 +176,182 @@ def _writer_for(compression: str) -> type[Writer]:
             super().__init__(*args, compression=kind, **kwargs)
 
     return _Writer
+
+
+# ---------------------------------------------------------------------------------------------
+# one step of every log, framed column-wise
+
+_MSG_HEAD_DTYPE = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"),
+                            ("log_time", "<u8"), ("publish_time", "<u8")])  # 31 bytes
+_MSG_INDEX_DTYPE = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"),
+                             ("n", "<u4"), ("log_time", "<u8"), ("offset", "<u8")])  # 31 bytes
+
+
+def _chunk_head_dtype(cs: int) -> np.dtype:
+    return np.dtype([("op", "u1"), ("len", "<u8"), ("start", "<u8"), ("end", "<u8"),
+                     ("usize", "<u8"), ("crc", "<u4"), ("comp", "u1", (cs,)),
+                     ("csize", "<u8")])
+
+
+def _chunk_index_dtype(k: int, cs: int) -> np.dtype:
+    return np.dtype([("op", "u1"), ("len", "<u8"), ("start", "<u8"), ("end", "<u8"),
+                     ("chunk_start", "<u8"), ("chunk_length", "<u8"), ("map_len", "<u4"),
+                     ("map", [("channel", "<u2"), ("offset", "<u8")], (k,)),
+                     ("mi_len", "<u8"), ("comp", "u1", (cs,)), ("csize", "<u8"),
+                     ("usize", "<u8")])
+
+
+_SLICES: dict[tuple[int, int], list[slice]] = {}
+
+
+def _split(data: bytes, size: int, count: int) -> list[bytes]:
+    """``data`` cut into ``count`` pieces of ``size`` bytes."""
+    cuts = _SLICES.get((size, count))
+    if cuts is None:
+        if len(_SLICES) > 256:
+            _SLICES.clear()
+        cuts = _SLICES[(size, count)] = [slice(i, i + size) for i in range(0, size * count, size)]
+    return list(map(data.__getitem__, cuts))
+
+
+class _BatchChunks:
+    """Each step of every log of a batch as one chunk, framed for the whole batch at once.
+
+    The bytes are :meth:`_StepWriter.write_step`'s (one chunk per step: the messages, the
+    chunk record, its message indexes; a chunk index and the statistics kept for the summary),
+    but the record heads, message indexes and chunk indexes of the B logs are built as NumPy
+    structured arrays in one pass per step, the chunk bodies by one ``bytes.join`` per log, and
+    each log's chunk is handed to the operating system by one ``os.write`` (the writers'
+    buffers are flushed first, and :meth:`sync` gives the writers their state back before
+    anything else is written). So a step still reaches every file before the next begins: a
+    SIGKILL loses at most the step being written.
+    """
+
+    def __init__(self, writers: Sequence[_StepWriter], cids: Sequence[int]) -> None:
+        self.writers = list(writers)
+        w0 = self.writers[0]
+        nb, k = len(self.writers), len(cids)
+        self.nb, self.k = nb, k
+        self.cids = tuple(int(c) for c in cids)
+        for w in self.writers:
+            w._stream.flush()
+        self.fds = [w._stream.fileno() for w in self.writers]
+        self.pos = np.array([w._pos for w in self.writers], dtype=np.int64)
+        self.data_crc = [w._data_crc for w in self.writers]
+        self.data_crcs = w0._enable_data_crcs
+        self.crcs = w0._enable_crcs
+        self.compress = w0._compress
+        cs = w0._compression_str
+        self.cs = cs
+        self.head = np.zeros(nb, dtype=_chunk_head_dtype(len(cs)))
+        self.head["op"] = _OP_CHUNK
+        self.head["comp"] = np.frombuffer(cs, dtype=np.uint8)
+        self.mi = np.zeros((nb, k), dtype=_MSG_INDEX_DTYPE)
+        self.mi["op"] = _OP_MESSAGE_INDEX
+        self.mi["len"] = 22
+        self.mi["channel"] = self.cids
+        self.mi["n"] = 16
+        self.ci_dtype = _chunk_index_dtype(k, len(cs))
+        self.ci_len = 60 + 10 * k + len(cs)
+        self.k31 = 31 * np.arange(k, dtype=np.int64)
+        self.msg_head = np.zeros(nb, dtype=_MSG_HEAD_DTYPE)
+        self.msg_head["op"] = _OP_MESSAGE
+        self.ci: list[np.ndarray] = []
+        self.broken = False
+        self.t_min: np.ndarray | None = None
+        self.t_max: np.ndarray | None = None
+
+    def heads(self, channel: int, seq: int, t_ns: np.ndarray, lens: np.ndarray) -> list[bytes]:
+        """The 31-byte Message record heads of one topic's B messages of ``lens`` bytes."""
+        h = self.msg_head
+        h["len"] = lens + 22
+        h["channel"] = channel
+        h["seq"] = seq
+        h["log_time"] = t_ns
+        h["publish_time"] = t_ns
+        return _split(h.tobytes(), 31, self.nb)
+
+    def write(self, t_ns: np.ndarray, bodies: list[bytes], lens: np.ndarray) -> None:
+        """Write one step: ``bodies[b]`` the records of log b's chunk, ``lens`` (B, k) the
+        data lengths of its k messages (channel order)."""
+        nb, k = self.nb, self.k
+        rec = lens + 31
+        usize = rec.sum(axis=1)
+        compressed = list(map(self.compress, bodies)) if self.compress is not None else bodies
+        csize = np.fromiter(map(len, compressed), dtype=np.int64, count=nb)
+        head = self.head
+        body_len = 36 + len(self.cs) + csize
+        head["len"] = body_len
+        head["start"] = t_ns
+        head["end"] = t_ns
+        head["usize"] = usize
+        if self.crcs:
+            head["crc"] = np.fromiter(map(_crc32, bodies), dtype=np.uint32, count=nb)
+        head["csize"] = csize
+        mi = self.mi
+        off = np.zeros((nb, k), dtype=np.int64)
+        np.cumsum(rec[:, :-1], axis=1, out=off[:, 1:])
+        mi["offset"] = off
+        mi["log_time"] = t_ns[:, None] if t_ns.ndim else t_ns
+        chunk_length = 9 + body_len
+        ci = np.zeros(nb, dtype=self.ci_dtype)
+        ci["op"] = _OP_CHUNK_INDEX
+        ci["len"] = self.ci_len
+        ci["start"] = t_ns
+        ci["end"] = t_ns
+        ci["chunk_start"] = self.pos
+        ci["chunk_length"] = chunk_length
+        ci["map_len"] = 10 * k
+        ci["map"]["channel"] = self.cids
+        ci["map"]["offset"] = (self.pos + chunk_length)[:, None] + self.k31
+        ci["mi_len"] = 31 * k
+        ci["comp"] = np.frombuffer(self.cs, dtype=np.uint8)
+        ci["csize"] = csize
+        ci["usize"] = usize
+        heads = _split(head.tobytes(), head.dtype.itemsize, nb)
+        indexes = _split(mi.tobytes(), 31 * k, nb)
+        outs = list(map(b"".join, zip(heads, compressed, indexes)))
+        if self.data_crcs:
+            self.data_crc = list(map(_crc32, outs, self.data_crc))
+        try:
+            for fd, out in zip(self.fds, outs):
+                if os.write(fd, out) != len(out):  # a short write (regular files: rare)
+                    raise OSError(f"short write to file descriptor {fd}")
+        except BaseException:
+            self.broken = True  # some logs have this step, some not: none gets a summary
+            raise
+        self.pos += chunk_length + 31 * k
+        self.ci.append(ci)
+        t = np.broadcast_to(t_ns, (nb,))
+        if self.t_min is None:
+            self.t_min, self.t_max = t.copy(), t.copy()
+        else:
+            np.minimum(self.t_min, t, out=self.t_min)
+            np.maximum(self.t_max, t, out=self.t_max)
+
+    def sync(self) -> None:
+        """Hand every writer its state back (position, CRC, indexes, statistics)."""
+        if self.broken:
+            raise LogError("a step was written to only some logs of the batch")
+        if self.ci:
+            ci = np.stack(self.ci)  # (steps, B)
+            n_steps = ci.shape[0]
+            for b, w in enumerate(self.writers):
+                w._pos = int(self.pos[b])
+                w._data_crc = self.data_crc[b]
+                w._chunk_index_records.append(ci[:, b].tobytes())
+                counts = w._channel_message_counts
+                for c in self.cids:
+                    counts[c] = counts.get(c, 0) + n_steps
+                t0, t1 = int(self.t_min[b]), int(self.t_max[b])
+                if w._message_count == 0 or t0 < w._message_start_time:
+                    w._message_start_time = t0
+                if t1 > w._message_end_time:
+                    w._message_end_time = t1
+                w._message_count += self.k * n_steps
+                w._chunk_count += n_steps
+        self.ci = []
+        self.t_min = self.t_max = None
 
 
 class _Log(MissionRecorder):
@@ -305,6 +491,13 @@ class BatchRecorder:
 
     def close(self, error: str | None = None) -> None:
         """Finish every open log: ``complete``, or ``failed`` with ``error``."""
+        fast, self._fast = getattr(self, "_fast", None), None
+        if fast is not None:
+            try:
+                fast.sync()
+            except Exception:
+                self.abandon()  # some logs hold a step the others lack: leave them cut
+                raise
         first: BaseException | None = None
         for i, log in enumerate(self.logs):
             if log._state != "open":
@@ -348,6 +541,11 @@ class BatchRecorder:
         self._field = field if self.field_topic else None
         # one log time per step for the batch when every log has the same clock
         self._t_ns_shared = len({log.clock() for log in self.logs}) == 1
+        # one chunk per step, every writer on the fast layout: frame the batch column-wise
+        self._fast = None
+        self._chunk_size = min(log._writer._chunk_size for log in self.logs)
+        self._fast_ok = all(log._flush_every == 1 and log._writer._fast_layout
+                            for log in self.logs)
 
     def _ref_rows(self, t: int) -> list[list[bytes]]:
         pb, gn = self._p_bar[t], self._g_n[t]
@@ -376,7 +574,8 @@ class BatchRecorder:
         u_app: np.ndarray,
     ) -> None:
         """Encode step ``t`` of every mission column-wise and append it to every log."""
-        step_text = str(int(t)).encode()
+        t = int(t)
+        step_text = str(t).encode()
         topics: list[tuple[str, list[list[bytes]]]] = [
             ("/frontal_points/truth", [encode_rows(self._truth[t]), encode_rows(self._truth_x[t]),
                                        encode_rows(self._truth_y[t])]),
@@ -390,28 +589,64 @@ class BatchRecorder:
             ("/controller/command", [encode_rows(u_cmd), encode_rows(u_app)]),
         ]
         nb = len(self.logs)
-        per_topic: list[list[bytes]] = []
+        # each topic: the pieces of its B messages (a list of B, or one repeated) and lengths
+        per_topic: list[tuple[list[Any], np.ndarray]] = []
         for topic, cols in topics:
             seps = _SEPARATORS[topic]
             prefix = b'{"step":' + step_text + seps[0]
             if len(cols[0]) == 1 and nb > 1:  # one shared message for the batch
-                per_topic.append([_join_one(prefix, seps, [c[0] for c in cols])] * nb)
-            else:
-                per_topic.append(_ASSEMBLE[len(cols)](prefix, seps, cols))
-        ids = self._cids
-        per_mission = [list(zip(ids, msgs)) for msgs in zip(*per_topic)]
+                msg = _join_one(prefix, seps, [c[0] for c in cols])
+                per_topic.append(([repeat(msg)], np.full(nb, len(msg), dtype=np.int64)))
+                continue
+            pieces: list[Any] = [repeat(prefix), cols[0]]
+            for sep, rows in zip(seps[1:], cols[1:]):
+                pieces += (repeat(sep), rows)
+            pieces.append(repeat(seps[-1]))
+            n = len(prefix) + sum(map(len, seps[1:]))
+            for rows in cols:
+                n = n + np.fromiter(map(len, rows), dtype=np.int64, count=nb)
+            per_topic.append((pieces, n))
+        cids = list(self._cids)
         if self._field is not None:
-            cid = self._ids["/field"]
+            cids.append(self._ids["/field"])
             specs = schema.TOPICS["/field"].fields
+            field_msgs = []
             for b, snap in enumerate(self._field):
                 log = self.logs[b]
                 values = dict(zip(("x", "y", "phi"), snap(t)))
-                msg: dict[str, Any] = {"step": int(t)}
+                msg: dict[str, Any] = {"step": t}
                 for spec in specs:  # the recorder's own checks and conversions
-                    msg[spec.name] = log._checked("/field", int(t), spec, values[spec.name])
-                log._check_grid(int(t), msg)
-                per_mission[b].append((cid, orjson.dumps(msg, option=_OPT)))
-        t = int(t)
-        t_ns0 = self.logs[0].log_time_ns(t) if self._t_ns_shared else None
+                    msg[spec.name] = log._checked("/field", t, spec, values[spec.name])
+                log._check_grid(t, msg)
+                field_msgs.append(orjson.dumps(msg, option=_OPT))
+            per_topic.append(([field_msgs],
+                              np.fromiter(map(len, field_msgs), dtype=np.int64, count=nb)))
+        if self._t_ns_shared:
+            t_ns = np.array(self.logs[0].log_time_ns(t), dtype=np.uint64)
+        else:
+            t_ns = np.array([log.log_time_ns(t) for log in self.logs], dtype=np.uint64)
+        lens = np.stack([n for _, n in per_topic], axis=1)  # (B, k)
+        chunk_bytes = int((lens + 31).sum(axis=1).max())
+        if self._fast_ok and chunk_bytes <= self._chunk_size and (
+            self._fast is not None or not any(log._writer._chunk_parts for log in self.logs)
+        ) and all(log._last_step is None or t > log._last_step for log in self.logs):
+            fast = self._fast
+            if fast is None:
+                fast = self._fast = _BatchChunks([log._writer for log in self.logs], cids)
+            cols_all: list[Any] = []
+            for cid, (pieces, n) in zip(cids, per_topic):
+                cols_all.append(fast.heads(cid, t, t_ns, n))
+                cols_all += pieces
+            bodies = list(map(b"".join, zip(*cols_all)))
+            fast.write(t_ns, bodies, lens)
+            for log in self.logs:
+                log._last_step = t
+                log.steps_recorded += 1
+            return
+        if self._fast is not None:  # a step the fast path does not frame: the writers' own
+            self._fast.sync()
+            self._fast = None
+        msgs = [list(map(b"".join, islice(zip(*pieces), nb))) for pieces, _ in per_topic]
         for b, log in enumerate(self.logs):
-            log.write_encoded(t, log.log_time_ns(t) if t_ns0 is None else t_ns0, per_mission[b])
+            log.write_encoded(t, int(t_ns) if t_ns.ndim == 0 else int(t_ns[b]),
+                              [(cid, m[b]) for cid, m in zip(cids, msgs)])

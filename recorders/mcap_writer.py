@@ -169,8 +169,10 @@ class Writer:
         use_summary_offsets: bool = True,
         enable_crcs: bool = True,
         enable_data_crcs: bool = False,
+        zstd_level: int = _ZSTD_LEVEL,
     ) -> None:
         self._should_close = False
+        self._zstd_level = int(zstd_level)
         if isinstance(output, (str, os.PathLike)):
             self._stream: Any = open(output, "wb")  # noqa: SIM115 - closed in finish()
             self._should_close = True
@@ -183,7 +185,7 @@ class Writer:
                 import zstandard
             except ImportError:
                 raise UnsupportedCompressionError("zstandard") from None
-            self._compress: Any = zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress
+            self._compress: Any = zstandard.ZstdCompressor(level=self._zstd_level).compress
             self._compression = "zstd"
         elif compression == CompressionType.LZ4:
             try:

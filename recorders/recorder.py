@@ -53,6 +53,10 @@ __all__ = ["MissionRecorder", "DEFAULT_CHUNK_SIZE", "encode_config", "npz_bytes"
 #: Upper bound on a chunk's uncompressed size (bytes). Steps are flushed one by one anyway;
 #: this only splits a step that is larger than it.
 DEFAULT_CHUNK_SIZE = 64 * 1024
+#: zstd level of the chunks: level 1 compresses a step's JSON chunk as small as mcap's level 3
+#: (137 kB against 139 kB for a chained-mass mission's 383 kB of messages) in 70 % of the time
+#: (benchmarks/bench_batch.py measures both). Readers do not depend on the level.
+ZSTD_LEVEL = 1
 
 #: Every index mcap writes, message indexes included: a tool that recovers a cut file by
 #: them (``rerun mcap check --recover``) keeps every complete chunk.
@@ -332,6 +336,7 @@ class MissionRecorder:
                 compression=CompressionType.ZSTD,
                 index_types=_INDEX_TYPES,
                 enable_data_crcs=True,
+                zstd_level=ZSTD_LEVEL,
             )
             writer.start(profile="", library=_LIBRARY)
             writer.add_metadata(schema.MISSION_METADATA, self._metadata)

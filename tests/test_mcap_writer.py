@@ -368,7 +368,12 @@ def test_rerun_mcap_check_passes(tmp_path, field):
 
 # -- the recorder on both writers ---------------------------------------------------------------
 class _McapWriterWithBatch(McapWriter):
-    """mcap's writer with the loop that FastWriter.add_messages is documented to equal."""
+    """mcap's writer with the loop that FastWriter.add_messages is documented to equal (and
+    mcap's own zstd level, 3: the recorder's ``zstd_level`` is set to it for the comparison)."""
+
+    def __init__(self, *args, zstd_level=3, **kwargs):
+        assert zstd_level == 3
+        super().__init__(*args, **kwargs)
 
     def add_messages(self, log_time, publish_time, sequence, messages):
         for channel_id, data in messages:
@@ -380,9 +385,12 @@ class _McapRecorder(recorder_module.MissionRecorder):
 
 
 def _record_both(tmp_path: Path, make: Callable[[Path, type], None]) -> tuple[bytes, bytes]:
-    """``make(path, recorder_class)`` run with the recorder on mcap's writer and on ours."""
-    make(tmp_path / "mcap.mcap", _McapRecorder)
-    make(tmp_path / "fast.mcap", recorder_module.MissionRecorder)
+    """``make(path, recorder_class)`` run with the recorder on mcap's writer and on ours (both
+    at mcap's zstd level, 3)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(recorder_module, "ZSTD_LEVEL", 3)
+        make(tmp_path / "mcap.mcap", _McapRecorder)
+        make(tmp_path / "fast.mcap", recorder_module.MissionRecorder)
     return (tmp_path / "mcap.mcap").read_bytes(), (tmp_path / "fast.mcap").read_bytes()
 
 
@@ -468,6 +476,7 @@ def test_synthetic_mission_reproduces_the_golden_fixture(tmp_path, monkeypatch):
     from recorders.synthetic import record_synthetic_mission
 
     monkeypatch.setattr(schema, "SCHEMA_VERSION", "1")
+    monkeypatch.setattr(recorder_module, "ZSTD_LEVEL", 3)  # mcap's level, the fixture's
 
     golden = GOLDEN.read_bytes()
     header = next(iter(StreamReader(io.BytesIO(golden)).records))
