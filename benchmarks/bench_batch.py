@@ -4,23 +4,29 @@
 
 * ``missions_per_s_unrecorded`` / ``missions_per_s_recorded``: 176-step, 8-vehicle chained-mass
   missions of the study's mix (the seven §6.1 controllers, each under its paper channel, at
-  Rφ/mean(|G|)² = 0.82), batched as a sweep flies them (lossless missions share one covariance
-  recursion, each makes its own solve: the logs are the one-at-a-time logs byte for byte),
-  beside ``baseline_*``: the same missions one at a time (:func:`recorders.mission.run_mission`,
-  :class:`recorders.recorder.MissionRecorder`). ``*_own`` are the batched rates with every
-  mission on its own covariance (the same bytes), ``*_regroup`` with the shared gain product
-  (``share_covariance="regroup"``: logs equal to round-off, not byte for byte). Rates are per CPU second of this process
+  Rφ/mean(|G|)² = 0.82), batched as a sweep flies them (the batched arithmetic: the
+  one-at-a-time numbers to round-off), beside ``baseline_*``: the same missions one at a time
+  (:func:`recorders.mission.run_mission`, :class:`recorders.recorder.MissionRecorder`).
+  ``*_own`` are the batched rates with every mission on its own covariance, ``*_exact`` with
+  ``exact=True`` (the single engine's operations: its numbers and log bytes, bit for bit).
+  Rates are per CPU second of this process
   (``time.process_time``: one core), so other processes on a shared machine distort them less
-  than wall time would; per controller too;
-* ``recording``: the recorded rate for each candidate — zstd level 3 (the default: the bytes of a
-  single mission's log), lz4, no compression, and zstd with a chunk every 2 steps — and the
+  than wall time would; per controller too. ``lossy_floor``: the flops of one batched lossy
+  update (:meth:`recorders.batch._BatchFilter._own_step`) × T at the stacked-``matmul`` rate
+  measured in the same run: the lossy missions' floor in this formulation;
+* ``recording``: the recorded rate for each candidate — zstd level 1 (the default), zstd level 3
+  (mcap's), lz4, no compression, and zstd with a chunk every 2 steps — and the
   per-mission recording floor on one mission's own messages: mcap's ``Writer.add_message``
   (mcap's own per-message cost, 64 KiB chunks, a flush per step, no compression), the project's
   writer on the same, foxglove-sdk's Rust writer (``foxglove.open_mcap``, pre-encoded JSON), and
-  zstd level 3 / 1 and lz4 of the same step chunks' bytes;
+  zstd level 3 / 1 and lz4 of the same step chunks' bytes, and one ``os.write`` per step
+  chunk (the crash guarantee's cost);
 * ``study_s``: the whole §6.2 study (the three recipes, 10,000 missions) recorded through
   :meth:`recorders.campaign.Campaign.run_tasks` (the sweep's chunk function) on two workers and
-  analyzed (wall clock, cached ensembles), with the peak RSS of a worker; skipped with
+  analyzed (wall clock, cached ensembles), in its parts (``setup_s``: the parent's scenario
+  sets; ``record_s``; ``analysis_s``: :func:`pursuit_replay.analysis.analyze_logs` on two
+  processes), with the peak RSS of the parent, of a worker, and their sum for the whole study
+  (parent + two workers, the bound on its resident memory); skipped with
   ``quick``. The baseline is the one-at-a-time engine's projected wall time for the same
   missions (its measured CPU time per mission here × missions / 2 workers);
 * ``peak_rss_MiB``: this process's peak resident memory (the batches of 64 above), beside
@@ -97,7 +103,7 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
 
     single = single_threaded_blas(run_mission)
     per: dict[str, dict[str, float]] = {}
-    modes = {"batch": True, "own": False, "regroup": "regroup"}
+    modes = {"batch": {}, "own": {"share_covariance": False}, "exact": {"exact": True}}
     tot = {"single": 0.0, "single_rec": 0.0}
     for k in modes:
         tot[k] = tot[k + "_rec"] = 0.0
@@ -119,13 +125,11 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
         bseeds = list(range(n_batch))
         bspecs = _specs(sc, kw, bseeds)
         row = {"channel": kw["channel"]}
-        for mode, share in modes.items():
-            b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, bspecs,
-                                           share_covariance=share)) / n_batch
+        for mode, kw_mode in modes.items():
+            b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, bspecs, **kw_mode)) / n_batch
             ms = [BatchMission(sc, sp, tmp / f"b-{name}-{mode}-{s}.mcap")
                   for s, sp in zip(bseeds, bspecs)]
-            br_cpu = _cpu(lambda: record_batch(ms, d, attachments=att,
-                                               share_covariance=share)) / n_batch
+            br_cpu = _cpu(lambda: record_batch(ms, d, attachments=att, **kw_mode)) / n_batch
             row[f"{mode}_ms_unrecorded"] = round(b_cpu * 1e3, 3)
             row[f"{mode}_ms_recorded"] = round(br_cpu * 1e3, 3)
             tot[mode] += b_cpu
@@ -136,20 +140,44 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
         tot["single"] += s_cpu
         tot["single_rec"] += sr_cpu
     k = len(_MIX)
+    lossy = [c for c in _MIX if kws[c]["channel"] != "PC" and kws[c]["channel"] != "NC"]
+    lossy_ms = float(np.mean([per[c]["batch_ms_unrecorded"] for c in lossy]))
     return {
+        "lossy_floor": {"controllers": lossy, **_lossy_floor(sc, designs[lossy[0]], lossy_ms)},
         "missions_per_s_unrecorded": round(k / tot["batch"], 1),
         "missions_per_s_unrecorded_own": round(k / tot["own"], 1),
-        "missions_per_s_unrecorded_regroup": round(k / tot["regroup"], 1),
+        "missions_per_s_unrecorded_exact": round(k / tot["exact"], 1),
         "baseline_missions_per_s_unrecorded": round(k / tot["single"], 1),
         "missions_per_s_recorded": round(k / tot["batch_rec"], 1),
         "missions_per_s_recorded_own": round(k / tot["own_rec"], 1),
-        "missions_per_s_recorded_regroup": round(k / tot["regroup_rec"], 1),
+        "missions_per_s_recorded_exact": round(k / tot["exact_rec"], 1),
         "baseline_missions_per_s_recorded": round(k / tot["single_rec"], 1),
         "speedup_unrecorded": round(tot["single"] / tot["batch"], 2),
         "speedup_recorded": round(tot["single_rec"] / tot["batch_rec"], 2),
         "per_controller": per,
         "goal": "≥ 300 recorded, ≥ 1000 unrecorded missions per CPU second",
     }
+
+
+def _lossy_floor(sc: Any, design: Any, per_mission_ms: float) -> dict[str, Any]:
+    """The flops of the batched lossy update per mission and step
+    (:meth:`recorders.batch._BatchFilter._own_step`: the stacked products, the Cholesky check,
+    the inverse), × T at the stacked-``matmul`` rate measured now: the floor of this
+    formulation, beside the measured batched lossy mission."""
+    s = design.system
+    n, m, p = s.n_states, int(s.H.shape[0]), int(s.Cy.shape[0])
+    flops = (2 * n * n * m + 2 * m * m * n + 2 * m * n * (n + p) + m**3 / 3 + 2 * m**3
+             + 2 * m * m * (n + p) + 2 * m * (n + p) + 3 * 2 * n * m * n + 2 * 2 * n**3
+             + 2 * n * m * m + 2 * n * n * p)
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(64, n, n)), rng.normal(size=(64, n, n))
+    best = min(_cpu(lambda: [np.matmul(a, b) for _ in range(50)]) for _ in range(3))
+    rate = 50 * 64 * 2 * n**3 / best
+    floor_ms = flops * sc.n_steps / rate * 1e3
+    return {"flops_per_mission_step": int(flops), "matmul_gflops": round(rate / 1e9, 2),
+            "floor_ms_per_mission": round(floor_ms, 3),
+            "measured_ms_per_mission": round(per_mission_ms, 3),
+            "measured_over_floor": round(per_mission_ms / floor_ms, 2)}
 
 
 def _one_mission_steps(path: Path) -> list[list[tuple[int, int, bytes]]]:
@@ -185,21 +213,28 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     unrec = min(_cpu(lambda: run_batch([sc] * n_batch, d, specs))
                 for _ in range(repeat)) / n_batch
     out["unrecorded_ms"] = round(unrec * 1e3, 3)
-    candidates = {"zstd3": ("zstd", 1), "lz4": ("lz4", 1), "none": ("none", 1),
-                  "zstd3_flush_every_2": ("zstd", 2)}
-    for label, (comp, every) in candidates.items():
+    import recorders.recorder as recorder_module
+
+    candidates = {"zstd1": ("zstd", 1, 1), "zstd3": ("zstd", 1, 3), "lz4": ("lz4", 1, 1),
+                  "none": ("none", 1, 1), "zstd1_flush_every_2": ("zstd", 2, 1)}
+    default_level = recorder_module.ZSTD_LEVEL
+    for label, (comp, every, level) in candidates.items():
         best = np.inf
-        for r in range(repeat):
-            ms = [BatchMission(sc, sp, tmp / f"{label}-{r}-{s}.mcap")
-                  for s, sp in zip(seeds, specs)]
-            best = min(best, _cpu(lambda: record_batch(
-                ms, d, attachments=att, compression=comp, flush_every=every)))
+        recorder_module.ZSTD_LEVEL = level
+        try:
+            for r in range(repeat):
+                ms = [BatchMission(sc, sp, tmp / f"{label}-{r}-{s}.mcap")
+                      for s, sp in zip(seeds, specs)]
+                best = min(best, _cpu(lambda: record_batch(
+                    ms, d, attachments=att, compression=comp, flush_every=every)))
+        finally:
+            recorder_module.ZSTD_LEVEL = default_level
         ms = best / n_batch * 1e3
         out[label] = {"recorded_ms": round(ms, 3), "recording_ms": round(ms - unrec * 1e3, 3),
                       "missions_per_s_recorded": round(1e3 / ms, 1),
                       "log_kB": round((tmp / f"{label}-0-0.mcap").stat().st_size / 1e3, 1)}
     # floors on one mission's own messages
-    steps = _one_mission_steps(tmp / "zstd3-0-0.mcap")
+    steps = _one_mission_steps(tmp / "zstd1-0-0.mcap")
     n_msgs = sum(len(s) for s in steps)
     topics = {i + 1: t for i, t in enumerate(schema.REQUIRED_TOPICS)}
 
@@ -248,6 +283,8 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     chunks = [b"".join(data for _, _, data in msgs) for msgs in steps]
     zc3 = zstandard.ZstdCompressor(level=3).compress
     zc1 = zstandard.ZstdCompressor(level=1).compress
+    fd = os.open(tmp / "writes.bin", os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    framed = [zc1(c) for c in chunks]
     floors = {
         "mcap_add_message": mcap_writer,
         "own_writer": own_writer,
@@ -255,6 +292,7 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
         "zstd3_per_step": lambda: [zc3(c) for c in chunks],
         "zstd1_per_step": lambda: [zc1(c) for c in chunks],
         "lz4_per_step": lambda: [lz4.frame.compress(c) for c in chunks],
+        "os_write_per_step": lambda: [os.write(fd, c) for c in framed],
     }
     res = {}
     for label, fn in floors.items():
@@ -265,8 +303,21 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
             continue
         res[label] = {"ms_per_mission": round(best * 1e3, 3),
                       "us_per_message": round(best / n_msgs * 1e6, 3)}
+    os.close(fd)
     out["floors_one_mission"] = res
     out["messages_per_mission"] = n_msgs
+    fl = {k: v["ms_per_mission"] for k, v in res.items() if isinstance(v, dict)}
+    if {"own_writer", "zstd1_per_step", "os_write_per_step"} <= set(fl):
+        floor = (unrec * 1e3 + fl["own_writer"] + fl["zstd1_per_step"]
+                 + fl["os_write_per_step"])
+        out["recorded_floor_ms"] = {
+            "value": round(floor, 3),
+            "parts": "this controller's unrecorded mission + the project's writer on its "
+                     "messages (framing, in memory) + zstd-1 of its step chunks + one os.write "
+                     "per step (the crash guarantee)",
+            "missions_per_s": round(1e3 / floor, 1),
+            "goal_ms": round(1e3 / 300, 3),
+            "gap_ms": round(floor - 1e3 / 300, 3)}
     return out
 
 
@@ -290,6 +341,7 @@ def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
 
     t0 = time.perf_counter()
     c0 = time.process_time()
+    setup_s = 0.0
     n_tasks = 0
     failures = 0
     cpu_s = 0.0
@@ -302,7 +354,9 @@ def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
         n_tasks += len(tasks)
         key = sweep._recipe_key(recipe)
         needed = tuple(sorted({int(t.instance) for t in tasks}))
+        ts = time.perf_counter()
         sweep._worker_state(sweep.WorkerSetup(sweep._sweep_setup, (recipe, needed, False), key))
+        setup_s += time.perf_counter() - ts
         chunks = sweep.plan_chunks(tasks, key=sweep._task_key, name=sweep._task_name,
                                    workers=workers)
         outcomes = sweep.run_chunks(
@@ -317,14 +371,20 @@ def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
     t_rec = time.perf_counter() - t0
     sweep.analyze_folder(out, workers=workers)
     study_s = time.perf_counter() - t0
-    return {"study_s": round(study_s, 1), "record_s": round(t_rec, 1), "missions": n_tasks,
+    child_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    parent_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"study_s": round(study_s, 1), "setup_s": round(setup_s, 1),
+            "record_s": round(t_rec - setup_s, 1), "analysis_s": round(study_s - t_rec, 1),
+            "missions": n_tasks,
             "failed": failures, "workers": workers,
             "mission_cpu_s": round(cpu_s, 1),
             "mission_cpu_s_per_worker": round(cpu_s / workers, 1),
             "parent_cpu_s": round(time.process_time() - c0, 1),
             "peak_rss_worker_MiB": round(rss_kib / 1024, 1),
-            "peak_rss_parent_MiB": round(
-                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "peak_rss_parent_MiB": round(parent_kib / 1024, 1),
+            "peak_rss_largest_child_MiB": round(child_kib / 1024, 1),
+            "peak_rss_study_MiB": round((parent_kib + workers * max(rss_kib, child_kib))
+                                        / 1024, 1),
             "goal": "≤ 60 s with cached ensembles"}
 
 
@@ -360,6 +420,7 @@ def run(*, quick: bool = False) -> dict[str, Any]:
             st = _study(tmp)
             fig["study"] = st
             fig["study_s"] = st["study_s"]
+            fig["study"]["gap_to_goal_s"] = round(st["study_s"] - 60.0, 1)
             # the one-at-a-time engine on the same missions, from its CPU cost per recorded
             # mission measured above (the study's mix), over two workers
             per_s = 1.0 / e["baseline_missions_per_s_recorded"]

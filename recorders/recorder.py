@@ -30,6 +30,7 @@ same inputs give a byte-identical file.
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import operator
@@ -57,6 +58,13 @@ DEFAULT_CHUNK_SIZE = 64 * 1024
 #: (137 kB against 139 kB for a chained-mass mission's 383 kB of messages) in 70 % of the time
 #: (benchmarks/bench_batch.py measures both). Readers do not depend on the level.
 ZSTD_LEVEL = 1
+
+@functools.lru_cache(maxsize=64)
+def _schema_bytes(topic: str, version: str) -> bytes:
+    """:func:`pursuit_replay.schema.schema_bytes`, encoded once per topic and schema version
+    (a batch opens its logs together; the JSON encoding is most of a log's set-up)."""
+    return schema.schema_bytes(topic)
+
 
 #: Every index mcap writes, message indexes included: a tool that recovers a cut file by
 #: them (``rerun mcap check --recover``) keeps every complete chunk.
@@ -348,7 +356,7 @@ class MissionRecorder:
                 schema_id = writer.register_schema(
                     name=schema.schema_name(topic),
                     encoding="jsonschema",
-                    data=schema.schema_bytes(topic),
+                    data=_schema_bytes(topic, schema.SCHEMA_VERSION),
                 )
                 channel_id = writer.register_channel(
                     topic=topic, message_encoding="json", schema_id=schema_id
