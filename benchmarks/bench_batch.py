@@ -426,7 +426,49 @@ def run(*, quick: bool = False) -> dict[str, Any]:
             per_s = 1.0 / e["baseline_missions_per_s_recorded"]
             fig["study"]["baseline_mission_cpu_s_per_worker"] = round(
                 st["missions"] * per_s / 2, 1)
+    fig["figures"] = _figures(fig)
     return fig
+
+
+def _fig(key: str, label: str, value: Any, unit: str, baseline_label: str, baseline: Any, *,
+         higher_is_better: bool = True, target: str = "", note: str = "") -> dict[str, Any]:
+    ratio = None if value is None or not baseline else float(value) / float(baseline)
+    return {"key": key, "label": label, "value": value, "unit": unit,
+            "baseline_label": baseline_label, "baseline": baseline, "ratio": ratio,
+            "higher_is_better": higher_is_better, "target": target, "note": note}
+
+
+def _figures(fig: dict[str, Any]) -> list[dict[str, Any]]:
+    """The headline figures, each beside its same-run baseline (the runner's table)."""
+    e, r = fig["engine"], fig["recording"]
+    lf = e["lossy_floor"]
+    out = [
+        _fig("missions_per_s_unrecorded", "unrecorded chained-mass missions per CPU s, batched",
+             e["missions_per_s_unrecorded"], "1/s", "one at a time, now",
+             e["baseline_missions_per_s_unrecorded"], target="≥ 1000",
+             note=(f"lossy missions {lf['measured_ms_per_mission']} ms against their floor "
+                   f"{lf['floor_ms_per_mission']} ms ({lf['flops_per_mission_step']} flops per "
+                   f"step at {lf['matmul_gflops']} GFLOP/s measured now)")),
+        _fig("missions_per_s_recorded", "recorded chained-mass missions per CPU s, batched",
+             e["missions_per_s_recorded"], "1/s", "one at a time, now",
+             e["baseline_missions_per_s_recorded"], target="≥ 300"),
+    ]
+    floor = r.get("recorded_floor_ms")
+    if floor:
+        out.append(_fig(
+            "recorded_ms_lower_bound", f"recorded {r['controller']} mission, batched (zstd-1)",
+            r["zstd1"]["recorded_ms"], "ms", "its floor: simulation + writer + zstd-1 + writes",
+            floor["value"], higher_is_better=False, target=f"≤ {floor['goal_ms']} ms",
+            note=f"gap of the floor to the goal: {floor['gap_ms']} ms"))
+    if fig.get("study_s") is not None:
+        st = fig["study"]
+        out.append(_fig(
+            "study_s", "whole §6.2 study on 2 workers (cached ensembles)", st["study_s"], "s",
+            "one at a time, projected", st.get("baseline_mission_cpu_s_per_worker"),
+            higher_is_better=False, target="≤ 60 s",
+            note=(f"setup {st['setup_s']} s, recording {st['record_s']} s, analysis "
+                  f"{st['analysis_s']} s; peak RSS of the study ≤ {st['peak_rss_study_MiB']} MiB")))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
