@@ -128,6 +128,9 @@ def _mcap_recorder_class() -> type:
     from recorders.recorder import MissionRecorder
 
     class McapWriterWithBatch(Writer):
+        def __init__(self, *args, zstd_level: int | None = None, **kwargs):  # noqa: ANN002, ANN003
+            super().__init__(*args, **kwargs)  # mcap picks its own zstd level (3)
+
         def add_messages(self, log_time, publish_time, sequence, messages):  # noqa: ANN001
             for channel_id, data in messages:
                 self.add_message(channel_id, log_time, data, publish_time, sequence)

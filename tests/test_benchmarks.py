@@ -93,3 +93,13 @@ def test_benchmarks_run_as_a_script():
     proc = subprocess.run([sys.executable, "-m", "benchmarks", "--only", "nope"], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "no benchmark nope" in proc.stderr
+
+
+def test_log_benchmark_runs_quick_with_the_recorders_writer_options():
+    """bench_log drives MissionRecorder on mcap's own Writer: every option the recorder passes
+    its writer (e.g. the zstd level) must be accepted there too, or the benchmark breaks."""
+    from benchmarks import bench_log
+
+    report = bench_log.run(quick=True)
+    rates = report["msgs_per_s"]
+    assert rates["record"] > 0 and rates["record_mcap_writer"] > 0
