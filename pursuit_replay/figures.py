@@ -149,7 +149,8 @@ def fig10_figure(analysis: Analysis, *, baseline: str = "lower-bound"):
             if ok.any():
                 ax.plot(r[ok], y[ok], "-o", ms=3, lw=1.3, color=_color(c, j), label=c)
         if k == 0:
-            ax.set_ylabel(f"normalised RMS error − {baseline}'s")
+            # two lines: on one, the label is taller than the panel and runs into the title
+            ax.set_ylabel(f"normalised RMS error\n− {baseline}'s")
     # one key for the controller panels (a controller has one colour in all of them), below the
     # figure: a legend inside a panel sits over some dataset's curves
     keyed: dict[str, object] = {}

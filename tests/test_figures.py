@@ -148,6 +148,23 @@ def test_fig10_legends_cover_no_curve_and_name_every_controller(sweep):
                                                               "double-gyre"]
 
 
+def test_fig10_axis_labels_stay_inside_the_figure_and_clear_of_the_title(sweep):
+    """A y label taller than its panel runs out of it, over the figure's title."""
+    _, res = sweep
+    fig = figures.fig10_figure(res)
+    fig.canvas.draw()
+    rend = fig.canvas.get_renderer()
+    whole = fig.bbox
+    title = fig._suptitle.get_window_extent(rend)
+    for ax in fig.axes:
+        for label in (ax.xaxis.label, ax.yaxis.label):
+            if not label.get_text():
+                continue
+            e = label.get_window_extent(rend)
+            assert whole.x0 <= e.x0 and e.x1 <= whole.x1 and whole.y0 <= e.y0 and e.y1 <= whole.y1
+            assert not e.overlaps(title), label.get_text()
+
+
 def test_the_overlap_check_sees_a_legend_over_curves(sweep):
     """The check itself: a legend put inside a panel, over its curves, is caught."""
     _, res = sweep
