@@ -238,13 +238,16 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     n_msgs = sum(len(s) for s in steps)
     topics = {i + 1: t for i, t in enumerate(schema.REQUIRED_TOPICS)}
 
-    def mcap_writer() -> None:
-        w = McapWriter(io.BytesIO(), chunk_size=64 * 1024, compression=CompressionType.NONE)
+    def _start(w: Any) -> None:
         w.start()
-        for cid, topic in topics.items():
+        for topic in topics.values():
             sid = w.register_schema(schema.schema_name(topic), "jsonschema",
                                     schema.schema_bytes(topic))
             w.register_channel(topic, "json", sid)
+
+    def mcap_writer() -> None:
+        w = McapWriter(io.BytesIO(), chunk_size=64 * 1024, compression=CompressionType.NONE)
+        _start(w)
         for s, msgs in enumerate(steps):
             for cid, t_ns, data in msgs:
                 w.add_message(cid, t_ns, data, t_ns, s)
@@ -253,11 +256,7 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
 
     def own_writer() -> None:
         w = _StepWriter(io.BytesIO(), chunk_size=64 * 1024, compression=CompressionType.NONE)
-        w.start()
-        for cid, topic in topics.items():
-            sid = w.register_schema(schema.schema_name(topic), "jsonschema",
-                                    schema.schema_bytes(topic))
-            w.register_channel(topic, "json", sid)
+        _start(w)
         for s, msgs in enumerate(steps):
             w.write_step(msgs[0][1], s, [(c, data) for c, _, data in msgs])
         w.finish()

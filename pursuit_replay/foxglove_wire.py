@@ -200,15 +200,8 @@ def sphere_fields(flat: bytes, offsets: np.ndarray, size_body: bytes, colors: Se
     ``flat`` / ``offsets`` (:func:`encode_points` with :data:`POSITION_KEY`), no rotation, of
     size ``size_body`` and colour ``colors[color_index[i]]``; the bytes of :func:`sphere` as
     entity fields."""
-    orient = pose(None, quaternion(0.0, 0.0, 0.0, 1.0))
     tails = [_len(2, size_body) + _len(3, c) for c in colors]
-    small, key = _SMALL, _LEN_KEY
-    out = []
-    for pos, c in zip(_fields_of(flat, offsets), np.asarray(color_index).tolist()):
-        p = pos + orient
-        body = key[1] + small[len(p)] + p + tails[c]
-        out.append(key[9] + (small[len(body)] if len(body) < 16384 else varint(len(body))) + body)
-    return out
+    return _posed_fields(9, flat, offsets, tails, color_index)
 
 
 def text_fields(flat: bytes, offsets: np.ndarray, labels: Sequence[str], label_index: np.ndarray, *,
@@ -216,15 +209,22 @@ def text_fields(flat: bytes, offsets: np.ndarray, labels: Sequence[str], label_i
                 color_body: bytes | None = None) -> list[bytes]:
     """``SceneEntity.texts`` fields, one per point: :func:`text` at each position field, no
     rotation, reading ``labels[label_index[i]]``."""
-    orient = pose(None, quaternion(0.0, 0.0, 0.0, 1.0))
     middle = ((b"\x10\x01" if billboard else b"") + _double(3, font_size)
               + (b"\x20\x01" if scale_invariant else b"")
               + (b"" if color_body is None else _len(5, color_body)))
     tails = [middle + (_len(6, s.encode()) if s else b"") for s in labels]
+    return _posed_fields(13, flat, offsets, tails, label_index)
+
+
+def _posed_fields(field: int, flat: bytes, offsets: np.ndarray, tails: Sequence[bytes],
+                  tail_index: np.ndarray) -> list[bytes]:
+    """Length-delimited ``field`` entries, one per point: a ``pose`` (field 1: the position
+    field, no rotation) followed by ``tails[tail_index[i]]``."""
+    orient = pose(None, quaternion(0.0, 0.0, 0.0, 1.0))
     small, key = _SMALL, _LEN_KEY
     out = []
-    for pos, k in zip(_fields_of(flat, offsets), np.asarray(label_index).tolist()):
+    for pos, k in zip(_fields_of(flat, offsets), np.asarray(tail_index).tolist()):
         p = pos + orient
         body = key[1] + small[len(p)] + p + tails[k]
-        out.append(key[13] + (small[len(body)] if len(body) < 16384 else varint(len(body))) + body)
+        out.append(key[field] + (small[len(body)] if len(body) < 16384 else varint(len(body))) + body)
     return out
