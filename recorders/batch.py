@@ -825,6 +825,7 @@ def record_batch(
     batch_size: int | None = None,
     compression: str = "zstd",
     flush_every: int = 1,
+    chunk_size: int | None = None,
     share_covariance: bool = True,
     exact: bool = False,
     keep_results: bool = False,
@@ -852,8 +853,8 @@ def record_batch(
         Also write ``/field`` (when every scenario has a snapshot).
     batch_size : int, optional
         Missions per batch (default :func:`batch_size_for`); the logs do not depend on it.
-    compression, flush_every
-        See :class:`recorders.batch_recorder.BatchRecorder`.
+    compression, flush_every, chunk_size
+        See :class:`recorders.batch_recorder.BatchRecorder` (``chunk_size`` None: its default).
     share_covariance : bool
         ``True``: lossless missions share one covariance recursion (see the module
         docstring); ``False``: every mission keeps its own (the same numbers to round-off,
@@ -897,6 +898,7 @@ def record_batch(
             [ms[i].path for i in group], [configs[i] for i in group],
             attachments=[atts[i] for i in group], field_topic=field,
             compression=compression, flush_every=flush_every,
+            **({} if chunk_size is None else {"chunk_size": chunk_size}),
         )
         rec.open()
         try:

@@ -183,8 +183,10 @@ def _writer_for(compression: str) -> type[Writer]:
 
 _MSG_HEAD_DTYPE = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"),
                             ("log_time", "<u8"), ("publish_time", "<u8")])  # 31 bytes
-_MSG_INDEX_DTYPE = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"),
-                             ("n", "<u4"), ("log_time", "<u8"), ("offset", "<u8")])  # 31 bytes
+def _message_index_dtype(steps: int) -> np.dtype:
+    """A Message Index record of ``steps`` entries (log time, offset): 15 + 16·steps bytes."""
+    return np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("n", "<u4"),
+                     ("e", [("log_time", "<u8"), ("offset", "<u8")], (steps,))])
 
 
 def _chunk_head_dtype(cs: int) -> np.dtype:
@@ -215,23 +217,29 @@ def _split(data: bytes, size: int, count: int) -> list[bytes]:
 
 
 class _BatchChunks:
-    """Each step of every log of a batch as one chunk, framed for the whole batch at once.
+    """The chunks of every log of a batch, framed for the whole batch at once.
 
-    The bytes are :meth:`_StepWriter.write_step`'s (one chunk per step: the messages, the
-    chunk record, its message indexes; a chunk index and the statistics kept for the summary),
-    but the record heads, message indexes and chunk indexes of the B logs are built as NumPy
-    structured arrays in one pass per step, the chunk bodies by one ``bytes.join`` per log, and
-    each log's chunk is handed to the operating system by one ``os.write`` (the writers'
-    buffers are flushed first, and :meth:`sync` gives the writers their state back before
-    anything else is written). So a step still reaches every file before the next begins: a
-    SIGKILL loses at most the step being written.
+    A chunk holds ``steps`` (1 or 2) consecutive steps of a log: the bytes are those the
+    writers' own path gives (:meth:`_StepWriter.write_step` for one step a chunk;
+    ``add_messages`` for each step then ``flush`` for two: the messages, the chunk record, its
+    message indexes; a chunk index and the statistics kept for the summary), but the record
+    heads, message indexes and chunk indexes of the B logs are built as NumPy structured arrays
+    in one pass, the chunk bodies by one ``bytes.join`` per log, and each log's chunk is handed
+    to the operating system by one ``os.write`` (the writers' buffers are flushed first, and
+    :meth:`sync` gives the writers their state back before anything else is written). So a
+    chunk reaches every file before the next step begins: a SIGKILL loses at most the step
+    being written (one step a chunk) or the last two steps (two a chunk: the first of a pair is
+    held in memory until the second is written with it, as the writers' own path holds it in
+    its open chunk).
     """
 
-    def __init__(self, writers: Sequence[_StepWriter], cids: Sequence[int]) -> None:
+    def __init__(self, writers: Sequence[_StepWriter], cids: Sequence[int], steps: int = 1) -> None:
+        if steps not in (1, 2):
+            raise LogError(f"a batch chunk holds 1 or 2 steps, not {steps}")
         self.writers = list(writers)
         w0 = self.writers[0]
         nb, k = len(self.writers), len(cids)
-        self.nb, self.k = nb, k
+        self.nb, self.k, self.steps = nb, k, steps
         self.cids = tuple(int(c) for c in cids)
         for w in self.writers:
             w._stream.flush()
@@ -241,75 +249,120 @@ class _BatchChunks:
         self.data_crcs = w0._enable_data_crcs
         self.crcs = w0._enable_crcs
         self.compress = w0._compress
+        self.limit = min(w._chunk_size for w in self.writers)
         cs = w0._compression_str
         self.cs = cs
         self.head = np.zeros(nb, dtype=_chunk_head_dtype(len(cs)))
         self.head["op"] = _OP_CHUNK
         self.head["comp"] = np.frombuffer(cs, dtype=np.uint8)
-        self.mi = np.zeros((nb, k), dtype=_MSG_INDEX_DTYPE)
+        mi_dtype = _message_index_dtype(steps)
+        self.mi_size = mi_dtype.itemsize
+        self.mi = np.zeros((nb, k), dtype=mi_dtype)
         self.mi["op"] = _OP_MESSAGE_INDEX
-        self.mi["len"] = 22
+        self.mi["len"] = 6 + 16 * steps
         self.mi["channel"] = self.cids
-        self.mi["n"] = 16
+        self.mi["n"] = 16 * steps
         self.ci_dtype = _chunk_index_dtype(k, len(cs))
         self.ci_len = 60 + 10 * k + len(cs)
-        self.k31 = 31 * np.arange(k, dtype=np.int64)
-        self.msg_head = np.zeros(nb, dtype=_MSG_HEAD_DTYPE)
+        self.k_mi = self.mi_size * np.arange(k, dtype=np.int64)
+        self.msg_head = np.zeros((nb, k), dtype=_MSG_HEAD_DTYPE)
         self.msg_head["op"] = _OP_MESSAGE
+        self.msg_head["channel"] = self.cids
         self.ci: list[np.ndarray] = []
         self.broken = False
+        self.n_steps = 0
         self.t_min: np.ndarray | None = None
         self.t_max: np.ndarray | None = None
+        #: the first step of a pair, not yet written: (t_ns, bodies, record lengths (B, k));
+        #: n_steps, t_min and t_max count the written steps only
+        self.pending: tuple[np.ndarray, list[bytes], np.ndarray] | None = None
 
-    def heads(self, channel: int, seq: int, t_ns: np.ndarray, lens: np.ndarray) -> list[bytes]:
-        """The 31-byte Message record heads of one topic's B messages of ``lens`` bytes."""
+    def heads(self, seq: int, t_ns: np.ndarray, lens: np.ndarray) -> list[bytes]:
+        """The 31-byte Message record heads of a step's messages, ``lens`` (B, k) bytes of
+        data each: B·k heads, mission-major (log b's k heads in channel order)."""
         h = self.msg_head
         h["len"] = lens + 22
-        h["channel"] = channel
         h["seq"] = seq
+        if t_ns.ndim:
+            t_ns = t_ns[:, None]
         h["log_time"] = t_ns
         h["publish_time"] = t_ns
-        return _split(h.tobytes(), 31, self.nb)
+        return _split(h.tobytes(), 31, self.nb * self.k)
+
+    def fits(self, lens: np.ndarray) -> bool:
+        """Whether a step of these data lengths (B, k) goes into the chunk the writers' own
+        path would give it whole (it closes a chunk as soon as it exceeds the chunk size)."""
+        usize = (lens + 31).sum(axis=1)
+        if self.pending is not None:
+            usize = usize + self.pending[2].sum(axis=1)
+        return int(usize.max()) <= self.limit
 
     def write(self, t_ns: np.ndarray, bodies: list[bytes], lens: np.ndarray) -> None:
-        """Write one step: ``bodies[b]`` the records of log b's chunk, ``lens`` (B, k) the
-        data lengths of its k messages (channel order)."""
+        """Take one step: ``bodies[b]`` the records of log b's step, ``lens`` (B, k) the data
+        lengths of its k messages (channel order). With two steps a chunk, the first of a pair
+        is held and written with the second."""
         nb, k = self.nb, self.k
         rec = lens + 31
-        usize = rec.sum(axis=1)
+        entries = self.mi["e"]  # (B, k, steps)
+        if self.steps == 1:
+            t0 = t_ns
+            usize = rec.sum(axis=1)
+            off = np.zeros((nb, k), dtype=np.int64)
+            np.cumsum(rec[:, :-1], axis=1, out=off[:, 1:])
+            entries["offset"][..., 0] = off
+            entries["log_time"][..., 0] = t_ns[:, None] if t_ns.ndim else t_ns
+        elif self.pending is None:
+            self.pending = (t_ns, bodies, rec)
+            return
+        else:
+            t0, first, rec0 = self.pending
+            self.pending = None
+            both = np.concatenate([rec0, rec], axis=1)  # (B, 2k): the chunk's records in order
+            off = np.zeros((nb, 2 * k), dtype=np.int64)
+            np.cumsum(both[:, :-1], axis=1, out=off[:, 1:])
+            usize = off[:, -1] + both[:, -1]
+            entries["offset"] = off.reshape(nb, 2, k).transpose(0, 2, 1)
+            entries["log_time"][..., 0] = t0[:, None] if t0.ndim else t0
+            entries["log_time"][..., 1] = t_ns[:, None] if t_ns.ndim else t_ns
+            bodies = list(map(b"".join, zip(first, bodies)))
+        self.n_steps += self.steps
+        if self.t_min is None:
+            self.t_min = np.zeros(nb, dtype=np.uint64)
+            self.t_max = np.zeros(nb, dtype=np.uint64)
+            self.t_min[:] = t0
+            self.t_max[:] = t_ns
+        else:
+            np.minimum(self.t_min, t0, out=self.t_min)
+            np.maximum(self.t_max, t_ns, out=self.t_max)
+        mi = self.mi
         compressed = list(map(self.compress, bodies)) if self.compress is not None else bodies
         csize = np.fromiter(map(len, compressed), dtype=np.int64, count=nb)
         head = self.head
         body_len = 36 + len(self.cs) + csize
         head["len"] = body_len
-        head["start"] = t_ns
+        head["start"] = t0
         head["end"] = t_ns
         head["usize"] = usize
         if self.crcs:
             head["crc"] = np.fromiter(map(_crc32, bodies), dtype=np.uint32, count=nb)
         head["csize"] = csize
-        mi = self.mi
-        off = np.zeros((nb, k), dtype=np.int64)
-        np.cumsum(rec[:, :-1], axis=1, out=off[:, 1:])
-        mi["offset"] = off
-        mi["log_time"] = t_ns[:, None] if t_ns.ndim else t_ns
         chunk_length = 9 + body_len
         ci = np.zeros(nb, dtype=self.ci_dtype)
         ci["op"] = _OP_CHUNK_INDEX
         ci["len"] = self.ci_len
-        ci["start"] = t_ns
+        ci["start"] = t0
         ci["end"] = t_ns
         ci["chunk_start"] = self.pos
         ci["chunk_length"] = chunk_length
         ci["map_len"] = 10 * k
         ci["map"]["channel"] = self.cids
-        ci["map"]["offset"] = (self.pos + chunk_length)[:, None] + self.k31
-        ci["mi_len"] = 31 * k
+        ci["map"]["offset"] = (self.pos + chunk_length)[:, None] + self.k_mi
+        ci["mi_len"] = self.mi_size * k
         ci["comp"] = np.frombuffer(self.cs, dtype=np.uint8)
         ci["csize"] = csize
         ci["usize"] = usize
         heads = _split(head.tobytes(), head.dtype.itemsize, nb)
-        indexes = _split(mi.tobytes(), 31 * k, nb)
+        indexes = _split(mi.tobytes(), self.mi_size * k, nb)
         outs = list(map(b"".join, zip(heads, compressed, indexes)))
         if self.data_crcs:
             self.data_crc = list(map(_crc32, outs, self.data_crc))
@@ -320,26 +373,24 @@ class _BatchChunks:
         except BaseException:
             self.broken = True  # some logs have this step, some not: none gets a summary
             raise
-        self.pos += chunk_length + 31 * k
+        self.pos += chunk_length + self.mi_size * k
         self.ci.append(ci)
-        t = np.broadcast_to(t_ns, (nb,))
-        if self.t_min is None:
-            self.t_min, self.t_max = t.copy(), t.copy()
-        else:
-            np.minimum(self.t_min, t, out=self.t_min)
-            np.maximum(self.t_max, t, out=self.t_max)
 
-    def sync(self) -> None:
-        """Hand every writer its state back (position, CRC, indexes, statistics)."""
+    def sync(self) -> bool:
+        """Hand every writer its state back (position, CRC, indexes, statistics, and a held
+        step as its open chunk). Returns whether a step was held (each log is then one step
+        into its next chunk)."""
         if self.broken:
             raise LogError("a step was written to only some logs of the batch")
-        if self.ci:
-            ci = np.stack(self.ci)  # (steps, B)
-            n_steps = ci.shape[0]
+        held = self.pending is not None
+        if self.n_steps:
+            ci = np.stack(self.ci) if self.ci else None  # (chunks, B)
+            n_steps, n_chunks = self.n_steps, len(self.ci)
             for b, w in enumerate(self.writers):
                 w._pos = int(self.pos[b])
                 w._data_crc = self.data_crc[b]
-                w._chunk_index_records.append(ci[:, b].tobytes())
+                if ci is not None:
+                    w._chunk_index_records.append(ci[:, b].tobytes())
                 counts = w._channel_message_counts
                 for c in self.cids:
                     counts[c] = counts.get(c, 0) + n_steps
@@ -349,9 +400,23 @@ class _BatchChunks:
                 if t1 > w._message_end_time:
                     w._message_end_time = t1
                 w._message_count += self.k * n_steps
-                w._chunk_count += n_steps
+                w._chunk_count += n_chunks
+        if held:
+            t_ns, bodies, rec = self.pending
+            off = np.zeros_like(rec)
+            np.cumsum(rec[:, :-1], axis=1, out=off[:, 1:])
+            for b, w in enumerate(self.writers):
+                t = int(t_ns[b]) if t_ns.ndim else int(t_ns)
+                w._chunk_parts = [bodies[b]]
+                w._chunk_len = int(rec[b].sum())
+                w._chunk_index = {c: [t, int(o)] for c, o in zip(self.cids, off[b].tolist())}
+                w._chunk_start = t
+                w._chunk_end = t
+        self.pending = None
         self.ci = []
+        self.n_steps = 0
         self.t_min = self.t_max = None
+        return held
 
 
 class _Log(MissionRecorder):
@@ -402,29 +467,6 @@ def _join_one(prefix: bytes, seps: tuple[bytes, ...], rows: Sequence[bytes]) -> 
         parts += (sep, row)
     parts.append(seps[-1])
     return b"".join(parts)
-
-
-def _assemble1(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
-    e = s[1]
-    return [b"".join((p, a, e)) for a in c[0]]
-
-
-def _assemble2(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
-    s1, e = s[1], s[2]
-    return [b"".join((p, a, s1, b, e)) for a, b in zip(c[0], c[1])]
-
-
-def _assemble3(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
-    s1, s2, e = s[1], s[2], s[3]
-    return [b"".join((p, a, s1, b, s2, d, e)) for a, b, d in zip(c[0], c[1], c[2])]
-
-
-def _assemble_n(p: bytes, s: tuple[bytes, ...], c: list[list[bytes]]) -> list[bytes]:
-    return [_join_one(p, s, rows) for rows in zip(*c)]
-
-
-_ASSEMBLE = {1: _assemble1, 2: _assemble2, 3: _assemble3, 4: _assemble_n, 5: _assemble_n,
-             6: _assemble_n}
 
 
 class BatchRecorder:
@@ -491,10 +533,9 @@ class BatchRecorder:
 
     def close(self, error: str | None = None) -> None:
         """Finish every open log: ``complete``, or ``failed`` with ``error``."""
-        fast, self._fast = getattr(self, "_fast", None), None
-        if fast is not None:
+        if getattr(self, "_fast", None) is not None:
             try:
-                fast.sync()
+                self._sync()
             except Exception:
                 self.abandon()  # some logs hold a step the others lack: leave them cut
                 raise
@@ -509,6 +550,14 @@ class BatchRecorder:
                 first = first or exc
         if first is not None:
             raise first
+
+    def _sync(self) -> None:
+        """End the column-wise framing: the writers (and each log's count of steps into its
+        open chunk) take their state back, a held step as their open chunk."""
+        fast, self._fast = self._fast, None
+        held = fast.sync()
+        for log in self.logs:
+            log._since_flush = 1 if held else 0
 
     def abandon(self) -> None:
         """Close every file without finishing it (the files are beyond repair)."""
@@ -543,20 +592,48 @@ class BatchRecorder:
         self._t_ns_shared = len({log.clock() for log in self.logs}) == 1
         # one chunk per step, every writer on the fast layout: frame the batch column-wise
         self._fast = None
-        self._chunk_size = min(log._writer._chunk_size for log in self.logs)
-        self._fast_ok = all(log._flush_every == 1 and log._writer._fast_layout
-                            for log in self.logs)
+        every = {log._flush_every for log in self.logs}
+        self._fast_steps = every.pop() if len(every) == 1 else 0
+        self._fast_ok = self._fast_steps in (1, 2) and all(log._writer._fast_layout
+                                                          for log in self.logs)
+        self._plan(n)
 
     def _ref_rows(self, t: int) -> list[list[bytes]]:
+        """The reference topic's rows when the batch shares one reference (one row each)."""
         pb, gn = self._p_bar[t], self._g_n[t]
-        g = self._G[t]
-        if self._shared_reference:
-            cols = [pb[0, :, 0], pb[0, :, 1], gn[0, :, 0], gn[0, :, 1], g, self._level[0]]
-            return [encode_rows(np.ascontiguousarray(c)[None, :]) for c in cols]
+        cols = [pb[0, :, 0], pb[0, :, 1], gn[0, :, 0], gn[0, :, 1], self._G[t], self._level[0]]
+        return [encode_rows(np.ascontiguousarray(c)[None, :]) for c in cols]
+
+    def _plan(self, n_sites: int) -> None:
+        """Where each topic's fields sit in a step's two stacked arrays: the floats
+        ``(B, F, N)`` and the booleans ``(B, 2, N)`` (each one ``orjson.dumps`` per step)."""
+        floats = ["truth.p_tilde", "truth.x", "truth.y", "estimate.p_tilde_hat",
+                  "estimate.p_tilde_std", "state.x", "state.y", "state.q_tilde",
+                  "measurement.z_phi", "measurement.z_q", "command.u_commanded",
+                  "command.u_applied"]
+        if not self._shared_reference:
+            floats += [f"reference.{f}" for f in schema.TOPICS["/frontal_points/reference"]
+                       .field_names]
+        bools = ["sensor.delivered", "network_command.delivered"]
+        short = {"/frontal_points/truth": "truth", "/frontal_points/reference": "reference",
+                 "/frontal_points/estimate": "estimate", "/vehicles/state": "state",
+                 "/vehicles/measurement": "measurement", "/network/sensor": "sensor",
+                 "/network/command": "network_command", "/controller/command": "command"}
         nb = len(self.logs)
-        cols = [pb[..., 0], pb[..., 1], gn[..., 0], gn[..., 1],
-                np.broadcast_to(g, (nb, g.shape[-1])), self._level]
-        return [encode_rows(np.broadcast_to(c, (nb, c.shape[-1]))) for c in cols]
+        self._n_float, self._n_bool = len(floats), len(bools)
+        self._fbuf = np.empty((nb, len(floats), n_sites))
+        self._bbuf = np.empty((nb, len(bools), n_sites), dtype=bool)
+        plan = []  # per topic (channel order): None (shared reference) or [(kind, index)]
+        for topic in schema.REQUIRED_TOPICS:
+            if topic == "/frontal_points/reference" and self._shared_reference:
+                plan.append(None)
+                continue
+            where = []
+            for name in schema.TOPICS[topic].field_names:
+                key = f"{short[topic]}.{name}"
+                where.append(("f", floats.index(key)) if key in floats else ("b", bools.index(key)))
+            plan.append(where)
+        self._topic_plan = plan
 
     def step(
         self,
@@ -573,38 +650,47 @@ class BatchRecorder:
         u_cmd: np.ndarray,
         u_app: np.ndarray,
     ) -> None:
-        """Encode step ``t`` of every mission column-wise and append it to every log."""
+        """Encode step ``t`` of every mission column-wise and append it to every log.
+
+        Every float field of every topic of the step is one row of one ``(B·F, N)`` array,
+        encoded by one ``orjson.dumps`` (the booleans by a second) and split into its rows; a
+        message is the bytes of its rows between its topic's fixed separators.
+        """
         t = int(t)
-        step_text = str(t).encode()
-        topics: list[tuple[str, list[list[bytes]]]] = [
-            ("/frontal_points/truth", [encode_rows(self._truth[t]), encode_rows(self._truth_x[t]),
-                                       encode_rows(self._truth_y[t])]),
-            ("/frontal_points/reference", self._ref_rows(t)),
-            ("/frontal_points/estimate", [encode_rows(p_hat), encode_rows(p_std)]),
-            ("/vehicles/state", [encode_rows(pos[..., 0]), encode_rows(pos[..., 1]),
-                                 encode_rows(q_tilde)]),
-            ("/vehicles/measurement", [encode_rows(z_phi), encode_rows(z_q)]),
-            ("/network/sensor", [encode_rows(sensor)]),
-            ("/network/command", [encode_rows(command)]),
-            ("/controller/command", [encode_rows(u_cmd), encode_rows(u_app)]),
-        ]
         nb = len(self.logs)
-        # each topic: the pieces of its B messages (a list of B, or one repeated) and lengths
+        fl, bl = self._fbuf, self._bbuf
+        cols = [self._truth[t], self._truth_x[t], self._truth_y[t], p_hat, p_std,
+                pos[..., 0], pos[..., 1], q_tilde, z_phi, z_q, u_cmd, u_app]
+        if not self._shared_reference:
+            pb, gn = self._p_bar[t], self._g_n[t]
+            cols += [pb[..., 0], pb[..., 1], gn[..., 0], gn[..., 1], self._G[t], self._level]
+        for i, c in enumerate(cols):
+            fl[:, i] = c
+        bl[:, 0] = sensor
+        bl[:, 1] = command
+        nf, nbool = self._n_float, self._n_bool
+        rows = {"f": encode_rows(fl.reshape(nb * nf, -1)), "b": encode_rows(bl.reshape(nb * nbool, -1))}
+        lens = {"f": np.fromiter(map(len, rows["f"]), dtype=np.int64, count=nb * nf).reshape(nb, nf),
+                "b": np.fromiter(map(len, rows["b"]), dtype=np.int64, count=nb * nbool).reshape(nb, nbool)}
+        width = {"f": nf, "b": nbool}
+        step_text = str(t).encode()
+        # each topic: the pieces of its B messages (iterables of B items) and their lengths
         per_topic: list[tuple[list[Any], np.ndarray]] = []
-        for topic, cols in topics:
+        for topic, where in zip(schema.REQUIRED_TOPICS, self._topic_plan):
             seps = _SEPARATORS[topic]
             prefix = b'{"step":' + step_text + seps[0]
-            if len(cols[0]) == 1 and nb > 1:  # one shared message for the batch
-                msg = _join_one(prefix, seps, [c[0] for c in cols])
+            if where is None:  # one shared message for the batch
+                msg = _join_one(prefix, seps, [c[0] for c in self._ref_rows(t)])
                 per_topic.append(([repeat(msg)], np.full(nb, len(msg), dtype=np.int64)))
                 continue
-            pieces: list[Any] = [repeat(prefix), cols[0]]
-            for sep, rows in zip(seps[1:], cols[1:]):
-                pieces += (repeat(sep), rows)
+            pieces: list[Any] = [repeat(prefix)]
+            n: Any = len(prefix) + sum(map(len, seps[1:]))
+            for i, (kind, j) in enumerate(where):
+                if i:
+                    pieces.append(repeat(seps[i]))
+                pieces.append(rows[kind][j :: width[kind]])
+                n = n + lens[kind][:, j]
             pieces.append(repeat(seps[-1]))
-            n = len(prefix) + sum(map(len, seps[1:]))
-            for rows in cols:
-                n = n + np.fromiter(map(len, rows), dtype=np.int64, count=nb)
             per_topic.append((pieces, n))
         cids = list(self._cids)
         if self._field is not None:
@@ -626,16 +712,22 @@ class BatchRecorder:
         else:
             t_ns = np.array([log.log_time_ns(t) for log in self.logs], dtype=np.uint64)
         lens = np.stack([n for _, n in per_topic], axis=1)  # (B, k)
-        chunk_bytes = int((lens + 31).sum(axis=1).max())
-        if self._fast_ok and chunk_bytes <= self._chunk_size and (
-            self._fast is not None or not any(log._writer._chunk_parts for log in self.logs)
-        ) and all(log._last_step is None or t > log._last_step for log in self.logs):
-            fast = self._fast
-            if fast is None:
-                fast = self._fast = _BatchChunks([log._writer for log in self.logs], cids)
+        fast = self._fast
+        if fast is not None and not fast.fits(lens):
+            self._sync()  # a chunk the fast path does not frame: the writers' own path
+            fast = None
+        if fast is None and self._fast_ok and all(
+            not log._writer._chunk_parts and log._since_flush == 0
+            and (log._last_step is None or t > log._last_step) for log in self.logs
+        ):
+            fast = _BatchChunks([log._writer for log in self.logs], cids, self._fast_steps)
+            fast = self._fast = fast if fast.fits(lens) else None
+        if fast is not None:
+            heads = fast.heads(t, t_ns, lens)
+            k = len(cids)
             cols_all: list[Any] = []
-            for cid, (pieces, n) in zip(cids, per_topic):
-                cols_all.append(fast.heads(cid, t, t_ns, n))
+            for j, (pieces, _) in enumerate(per_topic):
+                cols_all.append(heads[j::k])
                 cols_all += pieces
             bodies = list(map(b"".join, zip(*cols_all)))
             fast.write(t_ns, bodies, lens)
@@ -643,9 +735,6 @@ class BatchRecorder:
                 log._last_step = t
                 log.steps_recorded += 1
             return
-        if self._fast is not None:  # a step the fast path does not frame: the writers' own
-            self._fast.sync()
-            self._fast = None
         msgs = [list(map(b"".join, islice(zip(*pieces), nb))) for pieces, _ in per_topic]
         for b, log in enumerate(self.logs):
             log.write_encoded(t, int(t_ns) if t_ns.ndim == 0 else int(t_ns[b]),

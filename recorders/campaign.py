@@ -78,6 +78,7 @@ __all__ = [
     "LOCK_NAME",
     "PARTIAL_SUFFIX",
     "DEFAULT_MAX_MISSIONS",
+    "STEPS_PER_CHUNK",
     "FolderLockedError",
 ]
 
@@ -89,6 +90,10 @@ LOCK_NAME = ".pursuit-replay.lock"
 PARTIAL_SUFFIX = ".partial"
 #: recipes expanding to more missions than this need an explicit yes (``--yes``)
 DEFAULT_MAX_MISSIONS = 20_000
+#: steps per MCAP chunk in a campaign's logs: two halve the chunks, the compression frames and
+#: the writes (recording ~11 % and analysis ~20 % faster, logs ~14 % smaller, measured on the
+#: chained mass) at the price of the crash guarantee: a kill loses at most the last 2 steps
+STEPS_PER_CHUNK = 2
 
 class FolderLockedError(PursuitError):
     """Another process holds the output folder's lock."""
@@ -274,7 +279,7 @@ def record_mission(
     os.close(fd)
     try:
         with MissionRecorder(tmp, config, attachments={schema.MODEL_ATTACHMENT: attachment},
-                             field_topic=want_field) as rec:
+                             field_topic=want_field, flush_every=STEPS_PER_CHUNK) as rec:
             result = _run_mission(scenario, design, spec, rec, record_field=want_field)
     except BaseException as exc:
         if is_environment_error(exc) or isinstance(exc, KeyboardInterrupt) or not tmp.is_file():
@@ -603,7 +608,7 @@ class Campaign:
             results = record_batch(
                 missions, design, attachments={schema.MODEL_ATTACHMENT: blob},
                 record_field=self.recipe.record_field, batch_size=batch_size,
-                keep_results=True, error_text=_failure_text,
+                flush_every=STEPS_PER_CHUNK, keep_results=True, error_text=_failure_text,
             ) if missions else []
         except BaseException as exc:
             for *_, tmp in ready:

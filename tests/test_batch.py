@@ -147,11 +147,21 @@ def test_results_do_not_depend_on_batch_size(sc, name, channel):
                     np.testing.assert_array_equal(getattr(b, f), getattr(a, f), err_msg=f)
 
 
-def _single_log(path, sc, d, spec, att, extra_config=None):
+def _single_log(path, sc, d, spec, att, extra_config=None, **recorder):
     cfg = mission_config(sc, d, spec)
     cfg.update(extra_config or {})
-    with MissionRecorder(path, cfg, attachments=att, field_topic=True) as rec:
+    with MissionRecorder(path, cfg, attachments=att, field_topic=True, **recorder) as rec:
         _single(sc, d, spec, rec, record_field=True)
+
+
+def _chunk_sizes(path):
+    """The uncompressed sizes of a log's chunks and the steps each holds (mcap's reader)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return [(ci.uncompressed_size, ci.message_start_time, ci.message_end_time)
+            for ci in summary.chunk_indexes]
 
 
 def _att(sc, d, spec):
@@ -201,6 +211,47 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
                     np.testing.assert_array_equal(y, x, err_msg=f"{topic} {f}")
                 else:
                     _close(y, x, tol, f"{topic} {f}")
+
+
+@pytest.mark.parametrize("name, channel", [("naive", "IL"), ("lower-bound", "PC")])
+def test_two_steps_a_chunk_are_the_single_mission_s_bytes(sc, tmp_path, name, channel):
+    """``flush_every=2``: the batch's column-wise framing holds the first step of a pair and
+    writes both in one chunk: the bytes of MissionRecorder(flush_every=2), for a chunk size
+    that takes every pair, one that takes some pairs but not others (the batch falls back to
+    the writers' own path mid-pair and comes back), and one below a step (no fast path)."""
+    from recorders.recorder import DEFAULT_CHUNK_SIZE
+
+    d = _design(sc, name)
+    seeds = [3, 17, 5]
+    att = _att(sc, d, _spec(sc, channel, seeds[0]))
+    probe = tmp_path / "probe.mcap"
+    _single_log(probe, sc, d, _spec(sc, channel, seeds[0]), att)
+    step_bytes = sorted(u for u, _, _ in _chunk_sizes(probe))
+    assert len(step_bytes) == T
+    median = step_bytes[T // 2]
+    # two steps of median size: about half of the pairs fit, the others do not
+    sizes = {"all": DEFAULT_CHUNK_SIZE, "some": 2 * median, "none": step_bytes[0] // 2}
+    for label, cs in sizes.items():
+        for s in seeds:
+            _single_log(tmp_path / f"single-{label}-{s}.mcap", sc, d, _spec(sc, channel, s), att,
+                        flush_every=2, chunk_size=cs)
+        for bs in (1, 3):
+            ms = [BatchMission(sc, _spec(sc, channel, s), tmp_path / f"b{bs}-{label}-{s}.mcap")
+                  for s in seeds]
+            out = record_batch(ms, d, attachments=att, batch_size=bs, record_field=True,
+                               exact=True, flush_every=2, chunk_size=cs)
+            assert [o.status for o in out] == ["complete"] * 3
+        for s in seeds:
+            single = (tmp_path / f"single-{label}-{s}.mcap").read_bytes()
+            for bs in (1, 3):
+                assert (tmp_path / f"b{bs}-{label}-{s}.mcap").read_bytes() == single, (label, s, bs)
+    # the layouts are what the sizes say: pairs; pairs and single steps; split steps
+    two = [(t1 > t0) for _, t0, t1 in _chunk_sizes(tmp_path / f"b3-all-{seeds[0]}.mcap")]
+    assert len(two) == T // 2 and all(two)
+    some = _chunk_sizes(tmp_path / f"b3-some-{seeds[0]}.mcap")
+    assert T // 2 < len(some) < T
+    assert any(t1 > t0 for _, t0, t1 in some) and any(t1 == t0 for _, t0, t1 in some)
+    assert len(_chunk_sizes(tmp_path / f"b3-none-{seeds[0]}.mcap")) > T
 
 
 def test_shared_covariance_converges_to_the_filter_dare(sc):
@@ -315,7 +366,7 @@ _CHILD = textwrap.dedent(
         time.sleep(0.002)
     batch_recorder.BatchRecorder.step = slow_step
     ms = [BatchMission(sc, spec(s), f"{sys.argv[1]}/m{s}.mcap") for s in range(6)]
-    record_batch(ms, d, batch_size=6)
+    record_batch(ms, d, batch_size=6, flush_every=int(sys.argv[3]))
     """
 )
 _CHILD_SUPPORT = textwrap.dedent(
@@ -334,18 +385,22 @@ _CHILD_SUPPORT = textwrap.dedent(
 )
 
 
-def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_path):
+@pytest.mark.parametrize("flush_every", [1, 2])
+def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_path, flush_every):
     """A child records a batch of 6 missions and is SIGKILLed inside the recording of step 40.
 
     Every log of the batch must read back as truncated with whole steps 0..k−1,
-    t_done + 1 ≤ k ≤ t_start + 1: at most the step in progress is lost, in each log.
+    t_done + 1 ≤ k ≤ t_start + 1: at most the step in progress is lost, in each log; with two
+    steps a chunk, t_done ≤ k: at most the last two steps (the held first step of a pair and
+    the step in progress).
     """
     from pursuit_replay.replay import TruncatedLogWarning
 
     (tmp_path / "test_batch_child.py").write_text(_CHILD_SUPPORT)
     tests_dir = os.path.dirname(__file__)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), tests_dir, *sys.path]))
-    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path), str(tmp_path)],
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(tmp_path), str(tmp_path),
+                              str(flush_every)],
                              stdout=subprocess.PIPE, text=True, env=env)
     lines = []
     assert child.stdout is not None
@@ -367,7 +422,9 @@ def test_sigkill_mid_batch_loses_at_most_the_step_in_progress_in_every_log(tmp_p
         counts = set(log.message_counts.values())
         assert len(counts) == 1, "every recovered step is whole"
         k = counts.pop()
-        assert t_done + 1 <= k <= t_start + 1
+        assert t_done + 2 - flush_every <= k <= t_start + 1
+        if flush_every == 2:
+            assert k % 2 == 0  # whole pairs only
 
 
 # ---------------------------------------------------------------------------------------------
