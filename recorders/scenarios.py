@@ -87,7 +87,10 @@ class BilinearField:
     x, y
         Grid coordinates, strictly monotonic (either direction).
     phi
-        Array ``(T, ny, nx)``.
+        Array ``(T, ny, nx)``, kept in its own floating type and not copied when it already is
+        a contiguous float32 or float64 array (a held-out member of an in-memory ensemble is
+        a view of it): the interpolation itself is computed in float64 (float32 values are
+        promoted exactly), so the numbers are those of ``phi.astype(float64)``.
 
     Notes
     -----
@@ -101,7 +104,9 @@ class BilinearField:
     def __init__(self, x: np.ndarray, y: np.ndarray, phi: np.ndarray) -> None:
         x = np.asarray(x, float)
         y = np.asarray(y, float)
-        phi = np.asarray(phi, float)
+        phi = np.asarray(phi)
+        if phi.dtype != np.float32 and phi.dtype != np.float64:
+            phi = phi.astype(float)
         if phi.ndim != 3 or phi.shape[1:] != (y.size, x.size):
             raise EnsembleError(
                 f"field of shape {phi.shape} does not match the grid (ny={y.size}, nx={x.size})"
@@ -862,7 +867,9 @@ def _instance_field(
             snapshot = _Snapshot(fld["x"].values, fld["y"].values,
                                  np.asarray(fld["phi"].isel(member=0).values, float))
         return measure, snapshot
-    phi = np.asarray(src["phi"].isel(member=k).transpose("time", "y", "x").values, float)
+    # the member's field as the ensemble holds it (a view, float32 for the built-in ensembles:
+    # BilinearField interpolates in float64 all the same, and the snapshot converts its copy)
+    phi = src["phi"].isel(member=k).transpose("time", "y", "x").values
     x = np.asarray(src["x"].values, float)
     y = np.asarray(src["y"].values, float)
     measure = BilinearField(x, y, phi)

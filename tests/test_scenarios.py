@@ -126,6 +126,27 @@ def test_bilinear_field_matches_scipy_and_counts_clamps():
     assert f.n_clamped == 2
 
 
+def test_bilinear_field_keeps_float32_without_a_copy_and_gives_the_float64_numbers():
+    # a held-out member of a float32 ensemble is interpolated from a view of it, and the
+    # numbers are those of the float64 field (float32 → float64 is exact; the arithmetic is
+    # float64 either way)
+    rng = np.random.default_rng(4)
+    x, y = np.linspace(0.0, 2.0, 13), np.linspace(0.0, 1.0, 9)
+    ens = rng.standard_normal((3, 5, y.size, x.size)).astype(np.float32)
+    member = ens[1]
+    f32 = S.BilinearField(x, y, member)
+    f64 = S.BilinearField(x, y, member.astype(np.float64))
+    assert f32.phi.dtype == np.float32 and np.shares_memory(f32.phi, ens)
+    pts = np.column_stack([rng.uniform(-0.5, 2.5, 300), rng.uniform(-0.2, 1.2, 300)])
+    for t in range(5):
+        got = f32(t, pts)
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, f64(t, pts))
+    assert f32.n_clamped == f64.n_clamped > 0
+    # integer fields are converted
+    assert S.BilinearField(x, y, np.ones((2, y.size, x.size), dtype=int)).phi.dtype == np.float64
+
+
 def test_identification_rms_closed_form():
     # p̃_ij(t) = a_ij sin(2π t / 20) over 5 whole periods: RMS over time is a_ij/√2 exactly
     t = np.arange(100)
