@@ -14,13 +14,18 @@
   than wall time would; per controller too. ``lossy_floor``: the flops of one batched lossy
   update (:meth:`recorders.batch._BatchFilter._own_step`) × T at the stacked-``matmul`` rate
   measured in the same run: the lossy missions' floor in this formulation;
-* ``recording``: the recorded rate for each candidate — zstd level 1 (the default), zstd level 3
-  (mcap's), lz4, no compression, and zstd with a chunk every 2 steps — and the
-  per-mission recording floor on one mission's own messages: mcap's ``Writer.add_message``
-  (mcap's own per-message cost, 64 KiB chunks, a flush per step, no compression), the project's
-  writer on the same, foxglove-sdk's Rust writer (``foxglove.open_mcap``, pre-encoded JSON), and
-  zstd level 3 / 1 and lz4 of the same step chunks' bytes, and one ``os.write`` per step
-  chunk (the crash guarantee's cost);
+* ``recording``: the recorded rate for each candidate — zstd level 1 with two steps a chunk
+  (the campaigns' layout, :data:`recorders.campaign.STEPS_PER_CHUNK`), the same with one step a
+  chunk, zstd level 3 (mcap's), lz4, no compression — and, on one mission's own messages, the
+  writers side by side: mcap's ``Writer.add_message`` (mcap's own per-message cost, 64 KiB
+  chunks, a flush per step, no compression), the project's writer on the same, foxglove-sdk's
+  Rust writer (``foxglove.open_mcap``, pre-encoded JSON); and the libraries' own costs of the
+  recording: ``orjson`` of the mission's numbers (one call per step, as the recorder stacks
+  them), zstd level 3 / 1 and lz4 of its chunks, one ``os.write`` per chunk (the crash
+  guarantee's cost). ``recorded_floor_ms`` = the unrecorded mission + orjson + zstd-1 + the
+  writes: what a recording with no framing and no Python at all would cost.
+  ``analysis``: one log's :func:`pursuit_replay.analysis.mission_rms` beside its floor
+  (reading the file, zstd and the CRC of each chunk, one ``orjson.loads`` per decoded topic);
 * ``study_s``: the whole §6.2 study (the three recipes, 10,000 missions) recorded through
   :meth:`recorders.campaign.Campaign.run_tasks` (the sweep's chunk function) on two workers and
   analyzed (wall clock, cached ensembles), in its parts (``setup_s``: the parent's scenario
@@ -28,7 +33,9 @@
   processes), with the peak RSS of the parent, of a worker, and their sum for the whole study
   (parent + two workers, the bound on its resident memory); skipped with
   ``quick``. The baseline is the one-at-a-time engine's projected wall time for the same
-  missions (its measured CPU time per mission here × missions / 2 workers);
+  missions (its measured CPU time per mission here × missions / 2 workers); ``floor_s``: the
+  measured setup + every mission at the cheapest chained-mass mission's recorded floor plus
+  one log's analysis floor, over 2 workers;
 * ``peak_rss_MiB``: this process's peak resident memory (the batches of 64 above), beside
   ``batch_MiB_budget``, the memory :func:`recorders.batch.mission_bytes` allots such a batch.
 
@@ -49,6 +56,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 __all__ = ["run", "main"]
 
@@ -97,6 +105,7 @@ def _cpu(fn: Any) -> float:
 def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: Path,
                     n_single: int, n_batch: int) -> dict[str, Any]:
     from recorders.batch import BatchMission, record_batch, run_batch
+    from recorders.campaign import STEPS_PER_CHUNK
     from recorders.mission import mission_attachments, mission_config, run_mission
     from recorders.recorder import MissionRecorder, npz_bytes
     from recorders.threads import single_threaded_blas
@@ -118,7 +127,8 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
         def single_rec() -> None:
             for s, sp in zip(seeds, sspecs):
                 cfg = mission_config(sc, d, sp)
-                with MissionRecorder(tmp / f"s-{name}-{s}.mcap", cfg, attachments=att) as rec:
+                with MissionRecorder(tmp / f"s-{name}-{s}.mcap", cfg, attachments=att,
+                                     flush_every=STEPS_PER_CHUNK) as rec:
                     single(sc, d, sp, rec)
 
         sr_cpu = _cpu(single_rec) / n_single
@@ -129,7 +139,8 @@ def _engine_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tmp: 
             b_cpu = _cpu(lambda: run_batch([sc] * n_batch, d, bspecs, **kw_mode)) / n_batch
             ms = [BatchMission(sc, sp, tmp / f"b-{name}-{mode}-{s}.mcap")
                   for s, sp in zip(bseeds, bspecs)]
-            br_cpu = _cpu(lambda: record_batch(ms, d, attachments=att, **kw_mode)) / n_batch
+            br_cpu = _cpu(lambda: record_batch(ms, d, attachments=att,
+                                               flush_every=STEPS_PER_CHUNK, **kw_mode)) / n_batch
             row[f"{mode}_ms_unrecorded"] = round(b_cpu * 1e3, 3)
             row[f"{mode}_ms_recorded"] = round(br_cpu * 1e3, 3)
             tot[mode] += b_cpu
@@ -215,8 +226,10 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     out["unrecorded_ms"] = round(unrec * 1e3, 3)
     import recorders.recorder as recorder_module
 
-    candidates = {"zstd1": ("zstd", 1, 1), "zstd3": ("zstd", 1, 3), "lz4": ("lz4", 1, 1),
-                  "none": ("none", 1, 1), "zstd1_flush_every_2": ("zstd", 2, 1)}
+    # the campaign's layout (two steps a chunk) first; one step a chunk and the other
+    # compressions beside it
+    candidates = {"zstd1": ("zstd", 2, 1), "zstd1_one_step_a_chunk": ("zstd", 1, 1),
+                  "zstd3": ("zstd", 2, 3), "lz4": ("lz4", 2, 1), "none": ("none", 2, 1)}
     default_level = recorder_module.ZSTD_LEVEL
     for label, (comp, every, level) in candidates.items():
         best = np.inf
@@ -232,6 +245,7 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
         ms = best / n_batch * 1e3
         out[label] = {"recorded_ms": round(ms, 3), "recording_ms": round(ms - unrec * 1e3, 3),
                       "missions_per_s_recorded": round(1e3 / ms, 1),
+                      "steps_a_chunk": every,
                       "log_kB": round((tmp / f"{label}-0-0.mcap").stat().st_size / 1e3, 1)}
     # floors on one mission's own messages
     steps = _one_mission_steps(tmp / "zstd1-0-0.mcap")
@@ -280,18 +294,24 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
         writer.close()
 
     chunks = [b"".join(data for _, _, data in msgs) for msgs in steps]
+    pairs = [b"".join(chunks[i : i + 2]) for i in range(0, len(chunks), 2)]
     zc3 = zstandard.ZstdCompressor(level=3).compress
     zc1 = zstandard.ZstdCompressor(level=1).compress
     fd = os.open(tmp / "writes.bin", os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
-    framed = [zc1(c) for c in chunks]
+    framed = [zc1(c) for c in pairs]
+    floats, bools = _mission_arrays(steps)
+    opt = orjson.OPT_SERIALIZE_NUMPY
     floors = {
         "mcap_add_message": mcap_writer,
         "own_writer": own_writer,
         "foxglove_rust_writer": foxglove_writer,
-        "zstd3_per_step": lambda: [zc3(c) for c in chunks],
+        "orjson_numbers": lambda: [(orjson.dumps(f, option=opt), orjson.dumps(b, option=opt))
+                                   for f, b in zip(floats, bools)],
+        "zstd3_per_chunk": lambda: [zc3(c) for c in pairs],
+        "zstd1_per_chunk": lambda: [zc1(c) for c in pairs],
         "zstd1_per_step": lambda: [zc1(c) for c in chunks],
-        "lz4_per_step": lambda: [lz4.frame.compress(c) for c in chunks],
-        "os_write_per_step": lambda: [os.write(fd, c) for c in framed],
+        "lz4_per_chunk": lambda: [lz4.frame.compress(c) for c in pairs],
+        "os_write_per_chunk": lambda: [os.write(fd, c) for c in framed],
     }
     res = {}
     for label, fn in floors.items():
@@ -306,18 +326,78 @@ def _recording_figures(sc: Any, designs: dict[str, Any], kws: dict[str, Any], tm
     out["floors_one_mission"] = res
     out["messages_per_mission"] = n_msgs
     fl = {k: v["ms_per_mission"] for k, v in res.items() if isinstance(v, dict)}
-    if {"own_writer", "zstd1_per_step", "os_write_per_step"} <= set(fl):
-        floor = (unrec * 1e3 + fl["own_writer"] + fl["zstd1_per_step"]
-                 + fl["os_write_per_step"])
+    if {"orjson_numbers", "zstd1_per_chunk", "os_write_per_chunk"} <= set(fl):
+        lib = fl["orjson_numbers"] + fl["zstd1_per_chunk"] + fl["os_write_per_chunk"]
+        floor = unrec * 1e3 + lib
         out["recorded_floor_ms"] = {
             "value": round(floor, 3),
-            "parts": "this controller's unrecorded mission + the project's writer on its "
-                     "messages (framing, in memory) + zstd-1 of its step chunks + one os.write "
-                     "per step (the crash guarantee)",
+            "recording_part": round(lib, 3),
+            "parts": "this controller's unrecorded mission (batched) + the libraries' own cost "
+                     "of its recording: orjson of its numbers (one call per step), zstd-1 of "
+                     "its chunks (two steps each), one os.write per chunk (the crash "
+                     "guarantee); no framing, no Python",
             "missions_per_s": round(1e3 / floor, 1),
             "goal_ms": round(1e3 / 300, 3),
             "gap_ms": round(floor - 1e3 / 300, 3)}
+    out["analysis"] = _analysis_floor(tmp / "zstd1-0-0.mcap", repeat)
     return out
+
+
+def _mission_arrays(steps: list[list[tuple[int, int, bytes]]]) -> tuple[list, list]:
+    """A mission's numbers per step as the recorder stacks them: its float fields ``(F, N)``
+    and its boolean fields ``(2, N)`` (decoded from its log)."""
+    floats, bools = [], []
+    for msgs in steps:
+        f, b = [], []
+        for _, _, data in msgs:
+            for key, v in orjson.loads(data).items():
+                if key == "step" or not isinstance(v, list):
+                    continue
+                (b if v and isinstance(v[0], bool) else f).append(v)
+        floats.append(np.array(f, dtype=float))
+        bools.append(np.array(b, dtype=bool))
+    return floats, bools
+
+
+def _analysis_floor(path: Path, repeat: int) -> dict[str, Any]:
+    """One log's analysis (:func:`pursuit_replay.analysis.mission_rms`) beside the libraries'
+    own cost of it: reading the file, zstd-decompressing its chunks, the CRC of each, and one
+    ``orjson.loads`` of the two topics it decodes (their messages found by mcap's reader)."""
+    import zlib
+
+    import zstandard
+    from mcap.reader import make_reader
+
+    from pursuit_replay.analysis import mission_rms
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        want = {"/frontal_points/estimate", "/frontal_points/truth"}
+        payloads: dict[str, list[bytes]] = {t: [] for t in want}
+        for _, channel, message in reader.iter_messages(topics=sorted(want)):
+            payloads[channel.topic].append(message.data)
+    data = path.read_bytes()
+    frames = []
+    for ci in summary.chunk_indexes:
+        start = ci.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + len(ci.compression) + 8
+        frames.append(data[start : start + ci.compressed_size])
+    z = zstandard.ZstdDecompressor()
+    joined = {t: b"[" + b",".join(p) + b"]" for t, p in payloads.items()}
+
+    def floor() -> None:
+        path.read_bytes()
+        for fr in frames:
+            zlib.crc32(z.decompress(fr))
+        for j in joined.values():
+            orjson.loads(j)
+
+    lib = min(_cpu(floor) for _ in range(3 * repeat))
+    got = min(_cpu(lambda: mission_rms(path)) for _ in range(3 * repeat))
+    return {"ms_per_log": round(got * 1e3, 3), "floor_ms_per_log": round(lib * 1e3, 3),
+            "over_floor": round(got / lib, 2), "chunks": len(frames),
+            "floor_parts": "read the file + zstd-decompress and CRC each chunk + one "
+                           "orjson.loads of each decoded topic's messages"}
 
 
 def _chunk_with_rss(state: Any, tasks: Any, out_dir: Path) -> list[Any]:
@@ -425,6 +505,15 @@ def run(*, quick: bool = False) -> dict[str, Any]:
             per_s = 1.0 / e["baseline_missions_per_s_recorded"]
             fig["study"]["baseline_mission_cpu_s_per_worker"] = round(
                 st["missions"] * per_s / 2, 1)
+            # a floor: every mission as cheap as the cheapest chained-mass one at the libraries'
+            # own recording and analysis costs, on two workers, plus the measured setup
+            r = fig["recording"]
+            per_mission = (r["recorded_floor_ms"]["value"]
+                           + r["analysis"]["floor_ms_per_log"]) / 1e3
+            fig["study"]["floor_s"] = round(st["setup_s"] + st["missions"] * per_mission / 2, 1)
+            fig["study"]["floor_parts"] = (
+                "setup measured + missions × (the cheapest recorded mission's floor + one log's "
+                "analysis floor) / 2 workers")
     fig["figures"] = _figures(fig)
     return fig
 
@@ -456,9 +545,16 @@ def _figures(fig: dict[str, Any]) -> list[dict[str, Any]]:
     if floor:
         out.append(_fig(
             "recorded_ms_lower_bound", f"recorded {r['controller']} mission, batched (zstd-1)",
-            r["zstd1"]["recorded_ms"], "ms", "its floor: simulation + writer + zstd-1 + writes",
+            r["zstd1"]["recorded_ms"], "ms",
+            "its floor: simulation + orjson + zstd-1 + one write a chunk",
             floor["value"], higher_is_better=False, target=f"≤ {floor['goal_ms']} ms",
             note=f"gap of the floor to the goal: {floor['gap_ms']} ms"))
+    an = r.get("analysis")
+    if an:
+        out.append(_fig(
+            "analysis_ms_per_log", "analysis of one recorded chained-mass log (mission_rms)",
+            an["ms_per_log"], "ms", "its floor: read + zstd + CRC + orjson.loads",
+            an["floor_ms_per_log"], higher_is_better=False))
     if fig.get("study_s") is not None:
         st = fig["study"]
         out.append(_fig(
@@ -466,7 +562,8 @@ def _figures(fig: dict[str, Any]) -> list[dict[str, Any]]:
             "one at a time, projected", st.get("baseline_mission_cpu_s_per_worker"),
             higher_is_better=False, target="≤ 60 s",
             note=(f"setup {st['setup_s']} s, recording {st['record_s']} s, analysis "
-                  f"{st['analysis_s']} s; peak RSS of the study ≤ {st['peak_rss_study_MiB']} MiB")))
+                  f"{st['analysis_s']} s; floor {st.get('floor_s')} s; peak RSS of the study "
+                  f"≤ {st['peak_rss_study_MiB']} MiB")))
     return out
 
 
