@@ -262,9 +262,14 @@ class _BatchChunks:
         self.mi["len"] = 6 + 16 * steps
         self.mi["channel"] = self.cids
         self.mi["n"] = 16 * steps
-        self.ci_dtype = _chunk_index_dtype(k, len(cs))
-        self.ci_len = 60 + 10 * k + len(cs)
         self.k_mi = self.mi_size * np.arange(k, dtype=np.int64)
+        ci = self.ci_template = np.zeros(nb, dtype=_chunk_index_dtype(k, len(cs)))
+        ci["op"] = _OP_CHUNK_INDEX
+        ci["len"] = 60 + 10 * k + len(cs)
+        ci["map_len"] = 10 * k
+        ci["map"]["channel"] = self.cids
+        ci["mi_len"] = self.mi_size * k
+        ci["comp"] = np.frombuffer(cs, dtype=np.uint8)
         self.msg_head = np.zeros((nb, k), dtype=_MSG_HEAD_DTYPE)
         self.msg_head["op"] = _OP_MESSAGE
         self.msg_head["channel"] = self.cids
@@ -347,18 +352,12 @@ class _BatchChunks:
             head["crc"] = np.fromiter(map(_crc32, bodies), dtype=np.uint32, count=nb)
         head["csize"] = csize
         chunk_length = 9 + body_len
-        ci = np.zeros(nb, dtype=self.ci_dtype)
-        ci["op"] = _OP_CHUNK_INDEX
-        ci["len"] = self.ci_len
+        ci = self.ci_template.copy()
         ci["start"] = t0
         ci["end"] = t_ns
         ci["chunk_start"] = self.pos
         ci["chunk_length"] = chunk_length
-        ci["map_len"] = 10 * k
-        ci["map"]["channel"] = self.cids
         ci["map"]["offset"] = (self.pos + chunk_length)[:, None] + self.k_mi
-        ci["mi_len"] = self.mi_size * k
-        ci["comp"] = np.frombuffer(self.cs, dtype=np.uint8)
         ci["csize"] = csize
         ci["usize"] = usize
         heads = _split(head.tobytes(), head.dtype.itemsize, nb)
@@ -597,12 +596,16 @@ class BatchRecorder:
         self._fast_ok = self._fast_steps in (1, 2) and all(log._writer._fast_layout
                                                           for log in self.logs)
         self._plan(n)
+        self._ref_all = self._shared_reference_rows() if self._shared_reference else None
 
-    def _ref_rows(self, t: int) -> list[list[bytes]]:
-        """The reference topic's rows when the batch shares one reference (one row each)."""
-        pb, gn = self._p_bar[t], self._g_n[t]
-        cols = [pb[0, :, 0], pb[0, :, 1], gn[0, :, 0], gn[0, :, 1], self._G[t], self._level[0]]
-        return [encode_rows(np.ascontiguousarray(c)[None, :]) for c in cols]
+    def _shared_reference_rows(self) -> list[bytes]:
+        """The reference topic's rows of every step when the batch shares one reference: one
+        ``(T·6, N)`` array encoded at once (row ``6 t + i``: step t's i-th field)."""
+        pb, gn = self._p_bar[:, 0], self._g_n[:, 0]  # (T, N, 2)
+        g = np.broadcast_to(self._G, pb.shape[:2])
+        lv = np.broadcast_to(self._level[0], pb.shape[:2])
+        cols = np.stack([pb[..., 0], pb[..., 1], gn[..., 0], gn[..., 1], g, lv], axis=1)
+        return encode_rows(cols.reshape(-1, cols.shape[-1]))
 
     def _plan(self, n_sites: int) -> None:
         """Where each topic's fields sit in a step's two stacked arrays: the floats
@@ -634,6 +637,16 @@ class BatchRecorder:
                 where.append(("f", floats.index(key)) if key in floats else ("b", bools.index(key)))
             plan.append(where)
         self._topic_plan = plan
+        # a message's length: its fixed text + its rows' lengths (one matrix product a step)
+        k = len(plan)
+        self._len_f = np.zeros((len(floats), k), dtype=np.int64)
+        self._len_b = np.zeros((len(bools), k), dtype=np.int64)
+        self._len_fixed = np.zeros(k, dtype=np.int64)  # without the step's digits
+        for j, (topic, where) in enumerate(zip(schema.REQUIRED_TOPICS, plan)):
+            seps = _SEPARATORS[topic]
+            self._len_fixed[j] = len(b'{"step":') + sum(map(len, seps))
+            for kind, i in where or ():
+                (self._len_f if kind == "f" else self._len_b)[i, j] = 1
 
     def step(
         self,
@@ -674,24 +687,28 @@ class BatchRecorder:
                 "b": np.fromiter(map(len, rows["b"]), dtype=np.int64, count=nb * nbool).reshape(nb, nbool)}
         width = {"f": nf, "b": nbool}
         step_text = str(t).encode()
-        # each topic: the pieces of its B messages (iterables of B items) and their lengths
-        per_topic: list[tuple[list[Any], np.ndarray]] = []
-        for topic, where in zip(schema.REQUIRED_TOPICS, self._topic_plan):
+        msg_lens = lens["f"] @ self._len_f
+        msg_lens += lens["b"] @ self._len_b
+        msg_lens += self._len_fixed + len(step_text)
+        # each topic: the pieces of its B messages (iterables of B items); column j of
+        # msg_lens their lengths
+        per_topic: list[list[Any]] = []
+        for j, (topic, where) in enumerate(zip(schema.REQUIRED_TOPICS, self._topic_plan)):
             seps = _SEPARATORS[topic]
             prefix = b'{"step":' + step_text + seps[0]
             if where is None:  # one shared message for the batch
-                msg = _join_one(prefix, seps, [c[0] for c in self._ref_rows(t)])
-                per_topic.append(([repeat(msg)], np.full(nb, len(msg), dtype=np.int64)))
+                ref = self._ref_all[6 * t : 6 * t + 6]
+                msg = _join_one(prefix, seps, ref)
+                per_topic.append([repeat(msg)])
+                msg_lens[:, j] = len(msg)
                 continue
             pieces: list[Any] = [repeat(prefix)]
-            n: Any = len(prefix) + sum(map(len, seps[1:]))
-            for i, (kind, j) in enumerate(where):
+            for i, (kind, c) in enumerate(where):
                 if i:
                     pieces.append(repeat(seps[i]))
-                pieces.append(rows[kind][j :: width[kind]])
-                n = n + lens[kind][:, j]
+                pieces.append(rows[kind][c :: width[kind]])
             pieces.append(repeat(seps[-1]))
-            per_topic.append((pieces, n))
+            per_topic.append(pieces)
         cids = list(self._cids)
         if self._field is not None:
             cids.append(self._ids["/field"])
@@ -705,13 +722,14 @@ class BatchRecorder:
                     msg[spec.name] = log._checked("/field", t, spec, values[spec.name])
                 log._check_grid(t, msg)
                 field_msgs.append(orjson.dumps(msg, option=_OPT))
-            per_topic.append(([field_msgs],
-                              np.fromiter(map(len, field_msgs), dtype=np.int64, count=nb)))
+            per_topic.append([field_msgs])
+            field_lens = np.fromiter(map(len, field_msgs), dtype=np.int64, count=nb)
+            msg_lens = np.concatenate([msg_lens, field_lens[:, None]], axis=1)
         if self._t_ns_shared:
             t_ns = np.array(self.logs[0].log_time_ns(t), dtype=np.uint64)
         else:
             t_ns = np.array([log.log_time_ns(t) for log in self.logs], dtype=np.uint64)
-        lens = np.stack([n for _, n in per_topic], axis=1)  # (B, k)
+        lens = msg_lens  # (B, k)
         fast = self._fast
         if fast is not None and not fast.fits(lens):
             self._sync()  # a chunk the fast path does not frame: the writers' own path
@@ -726,7 +744,7 @@ class BatchRecorder:
             heads = fast.heads(t, t_ns, lens)
             k = len(cids)
             cols_all: list[Any] = []
-            for j, (pieces, _) in enumerate(per_topic):
+            for j, pieces in enumerate(per_topic):
                 cols_all.append(heads[j::k])
                 cols_all += pieces
             bodies = list(map(b"".join, zip(*cols_all)))
@@ -735,7 +753,7 @@ class BatchRecorder:
                 log._last_step = t
                 log.steps_recorded += 1
             return
-        msgs = [list(map(b"".join, islice(zip(*pieces), nb))) for pieces, _ in per_topic]
+        msgs = [list(map(b"".join, islice(zip(*pieces), nb))) for pieces in per_topic]
         for b, log in enumerate(self.logs):
             log.write_encoded(t, int(t_ns) if t_ns.ndim == 0 else int(t_ns[b]),
                               [(cid, m[b]) for cid, m in zip(cids, msgs)])

@@ -254,6 +254,38 @@ def test_two_steps_a_chunk_are_the_single_mission_s_bytes(sc, tmp_path, name, ch
     assert len(_chunk_sizes(tmp_path / f"b3-none-{seeds[0]}.mcap")) > T
 
 
+@pytest.mark.parametrize("flush_every", [1, 2])
+def test_a_batch_of_scenarios_with_their_own_reference_writes_each_one_s_bytes(
+    sc, tmp_path, flush_every
+):
+    """Missions sharing G but not the reference points or the level fly in one batch; each log
+    carries its own reference topic: the bytes of its single-mission log."""
+    from recorders.scenarios import ChainedMassField
+
+    shifted_p_bar = sc.p_bar + np.array([0.25, -0.5])
+    other = Scenario(**{**sc.__dict__, "p_bar": shifted_p_bar, "level": sc.level + 1.5,
+                        "instance": sc.instance + 1,
+                        "measure": ChainedMassField(sc.level + 1.5, np.broadcast_to(sc.G, (T, N)),
+                                                    shifted_p_bar, sc.g_n, sc.truth_p_tilde)})
+    d = _design(sc, "naive")
+    scs = [sc, other, sc, other]
+    specs = [_spec(s, "IL", seed) for s, seed in zip(scs, [3, 4, 5, 6])]
+    att = _att(sc, d, specs[0])
+    for i, (s, spec) in enumerate(zip(scs, specs)):
+        _single_log(tmp_path / f"single-{i}.mcap", s, d, spec, att, flush_every=flush_every)
+    ms = [BatchMission(s, spec, tmp_path / f"batch-{i}.mcap")
+          for i, (s, spec) in enumerate(zip(scs, specs))]
+    out = record_batch(ms, d, attachments=att, exact=True, record_field=True,
+                       flush_every=flush_every)
+    assert [o.status for o in out] == ["complete"] * 4
+    for i in range(4):
+        assert (tmp_path / f"batch-{i}.mcap").read_bytes() == \
+            (tmp_path / f"single-{i}.mcap").read_bytes(), i
+    ref = open_log(tmp_path / "batch-1.mcap")["/frontal_points/reference"]
+    np.testing.assert_array_equal(ref["p_bar_x"].values, shifted_p_bar[..., 0])
+    np.testing.assert_array_equal(ref["level"].values, np.full((T, N), sc.level + 1.5))
+
+
 def test_shared_covariance_converges_to_the_filter_dare(sc):
     """Lossless missions share P(t); its p̃ variance tends to the DARE's (scipy, independent),
     as does each mission's own covariance in the batched update (``share_covariance=False``)."""
