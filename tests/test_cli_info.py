@@ -177,3 +177,24 @@ def test_utc_and_duration_text():
     assert duration_text(24.5) == "24.5 s"
     assert duration_text(3600) == "3600 s (1 h)"
     assert duration_text(7 * 86400 + 90) == "604890 s (7 d 2 min)"
+
+
+def test_info_on_a_foxglove_export_says_what_the_file_is(tmp_path, capsys):
+    # an export of the golden log: one line naming it a Foxglove export, exit 2
+    from pursuit_replay.foxglove_export import export_foxglove
+
+    out = tmp_path / "golden.foxglove.mcap"
+    export_foxglove(GOLDEN, out)
+    assert main(["info", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "a Foxglove export (" in err and "foxglove.SceneUpdate" in err
+    assert "not a mission log" in err
+    # a damaged mission log still gets the reader's own reason, not the export hint
+    bad = tmp_path / "bad.mcap"
+    data = bytearray(GOLDEN.read_bytes())
+    data[-20] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    assert main(["info", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "Foxglove export" not in err and "error" in err

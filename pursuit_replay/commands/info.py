@@ -173,9 +173,18 @@ def run(args: argparse.Namespace) -> int:
 
     from pursuit_replay.replay import TruncatedLogWarning, open_log
 
+    from pursuit_replay.errors import LogError
+
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        log = open_log(args.log)
+        try:
+            log = open_log(args.log)
+        except LogError as exc:
+            what = _export_kind(args.log)
+            if what is None:
+                raise
+            raise LogError(f"{args.log}: {what}, not a mission log: open it in Foxglove (with "
+                           "its .layout.json); `info` reads the mission log it came from") from exc
     for w in caught:  # one line each, no Python warning boilerplate
         kind = "truncated" if issubclass(w.category, TruncatedLogWarning) else "warning"
         print(f"pursuit-replay info: {kind}: {w.message}", file=sys.stderr)
@@ -188,3 +197,22 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(format_summary(summary))
     return 0
+
+
+def _export_kind(path: str) -> str | None:
+    """``"a Foxglove export (…)"`` when the MCAP file at ``path`` carries Foxglove's protobuf
+    schemas and none of the mission contract's topics; None otherwise (or unreadable)."""
+    from pursuit_replay.errors import PursuitError
+    from pursuit_replay.scan import scan_mcap
+
+    try:
+        sc = scan_mcap(path, topics=())
+    except (PursuitError, OSError):
+        return None
+    foxglove = sorted({sc.schemas[c.schema_id].name for c in sc.channels.values()
+                       if c.message_encoding == "protobuf" and c.schema_id in sc.schemas
+                       and sc.schemas[c.schema_id].name.startswith("foxglove.")})
+    ours = any(c.topic in schema.REQUIRED_TOPICS for c in sc.channels.values())
+    if not foxglove or ours:
+        return None
+    return f"a Foxglove export ({', '.join(foxglove)} on protobuf channels)"
