@@ -334,27 +334,36 @@ def test_bilinear_measurement_batched_equals_the_field(sc):
     assert sum(f.n_clamped for f in fields) > 0
 
 
-def test_a_failing_mission_fails_alone(sc, tmp_path):
+@pytest.mark.parametrize("flush_every, fail_at", [(1, 10), (2, 10), (2, 11)])
+def test_a_failing_mission_fails_alone(sc, tmp_path, flush_every, fail_at):
+    # with two steps a chunk and an odd failing step, the last step recorded is the first of a
+    # pair: the closed log still holds it
     d = _design(sc, "naive")
 
     def broken(t, pos):
-        if t == 10:
-            raise ValueError("sensor fault at step 10")
+        if t == fail_at:
+            raise ValueError(f"sensor fault at step {fail_at}")
         return sc.measure(t, pos)
 
     bad = Scenario(**{**sc.__dict__, "measure": broken, "instance": 8})
     ms = [BatchMission(s, _spec(sc, "IL", seed), tmp_path / f"m{i}.mcap")
           for i, (s, seed) in enumerate([(sc, 1), (bad, 2), (sc, 3)])]
-    out = record_batch(ms, d, batch_size=3, exact=True)
+    out = record_batch(ms, d, batch_size=3, exact=True, flush_every=flush_every,
+                       record_field=True)
     assert [o.status for o in out] == ["complete", "failed", "complete"]
-    assert "sensor fault at step 10" in out[1].error
+    assert f"sensor fault at step {fail_at}" in out[1].error
     log = open_log(tmp_path / "m1.mcap")
-    assert log.status == "failed" and "sensor fault" in log.error and log.steps_recorded == 10
+    assert log.status == "failed" and "sensor fault" in log.error
+    assert log.steps_recorded == fail_at and not log.truncated
+    assert set(log.message_counts.values()) == {fail_at}
+    _single_log(tmp_path / "bad.mcap", sc, d, _spec(sc, "IL", 2), None, flush_every=flush_every)
+    whole = open_log(tmp_path / "bad.mcap")  # the same mission, not failing: the same steps
+    np.testing.assert_array_equal(log["/vehicles/measurement"]["z_phi"].values,
+                                  whole["/vehicles/measurement"]["z_phi"].values[:fail_at])
     for i, seed in ((0, 1), (2, 3)):
-        _single_log(tmp_path / f"s{i}.mcap", sc, d, _spec(sc, "IL", seed), None)
-    single = open_log(tmp_path / "s0.mcap")
-    np.testing.assert_array_equal(open_log(tmp_path / "m0.mcap")["/vehicles/measurement"]["z_phi"],
-                                  single["/vehicles/measurement"]["z_phi"])
+        _single_log(tmp_path / f"s{i}.mcap", sc, d, _spec(sc, "IL", seed), None,
+                    flush_every=flush_every)
+        assert (tmp_path / f"m{i}.mcap").read_bytes() == (tmp_path / f"s{i}.mcap").read_bytes()
 
 
 def test_batch_size_and_memory_budget():
