@@ -34,8 +34,8 @@
   (parent + two workers, the bound on its resident memory); skipped with
   ``quick``. The baseline is the one-at-a-time engine's projected wall time for the same
   missions (its measured CPU time per mission here × missions / 2 workers); ``floor_s``: the
-  measured setup + every mission at the cheapest chained-mass mission's recorded floor plus
-  one log's analysis floor, over 2 workers;
+  measured setup + every mission simulated at the Lower Bound's batched cost (lossless) or its
+  flop floor (lossy), recorded and analyzed at the libraries' own costs, over 2 workers;
 * ``peak_rss_MiB``: this process's peak resident memory (the batches of 64 above), beside
   ``batch_MiB_budget``, the memory :func:`recorders.batch.mission_bytes` allots such a batch.
 
@@ -422,6 +422,7 @@ def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
     c0 = time.process_time()
     setup_s = 0.0
     n_tasks = 0
+    n_lossy = 0
     failures = 0
     cpu_s = 0.0
     rss_kib = 0
@@ -431,6 +432,7 @@ def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
         recipe = recipes.apply_overrides(recipes.load_recipe(name), instances=instances)
         tasks = recipes.expand(recipe)
         n_tasks += len(tasks)
+        n_lossy += sum(t.channel not in ("NC", "PC") for t in tasks)
         key = sweep._recipe_key(recipe)
         needed = tuple(sorted({int(t.instance) for t in tasks}))
         ts = time.perf_counter()
@@ -454,7 +456,7 @@ def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
     parent_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return {"study_s": round(study_s, 1), "setup_s": round(setup_s, 1),
             "record_s": round(t_rec - setup_s, 1), "analysis_s": round(study_s - t_rec, 1),
-            "missions": n_tasks,
+            "missions": n_tasks, "lossy_missions": n_lossy,
             "failed": failures, "workers": workers,
             "mission_cpu_s": round(cpu_s, 1),
             "mission_cpu_s_per_worker": round(cpu_s / workers, 1),
@@ -505,15 +507,20 @@ def run(*, quick: bool = False) -> dict[str, Any]:
             per_s = 1.0 / e["baseline_missions_per_s_recorded"]
             fig["study"]["baseline_mission_cpu_s_per_worker"] = round(
                 st["missions"] * per_s / 2, 1)
-            # a floor: every mission as cheap as the cheapest chained-mass one at the libraries'
-            # own recording and analysis costs, on two workers, plus the measured setup
+            # a floor: the study's missions simulated at the cheapest chained-mass cost (the
+            # lossless Lower Bound, measured batched) or, the lossy ones, at their flop floor;
+            # recorded and analyzed at the libraries' own costs; on two workers; plus the
+            # measured setup
             r = fig["recording"]
-            per_mission = (r["recorded_floor_ms"]["value"]
-                           + r["analysis"]["floor_ms_per_log"]) / 1e3
-            fig["study"]["floor_s"] = round(st["setup_s"] + st["missions"] * per_mission / 2, 1)
+            lib_ms = r["recorded_floor_ms"]["recording_part"] + r["analysis"]["floor_ms_per_log"]
+            sim_ms = ((st["missions"] - st["lossy_missions"]) * r["unrecorded_ms"]
+                      + st["lossy_missions"] * e["lossy_floor"]["floor_ms_per_mission"])
+            fig["study"]["floor_s"] = round(
+                st["setup_s"] + (st["missions"] * lib_ms + sim_ms) / 1e3 / 2, 1)
             fig["study"]["floor_parts"] = (
-                "setup measured + missions × (the cheapest recorded mission's floor + one log's "
-                "analysis floor) / 2 workers")
+                "setup measured + Σ over missions of (simulation: the Lower Bound's batched cost "
+                "for lossless missions, the flop floor for lossy ones; + orjson + zstd-1 + one "
+                "write a chunk + one log's analysis floor) / 2 workers")
     fig["figures"] = _figures(fig)
     return fig
 
