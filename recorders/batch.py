@@ -304,6 +304,14 @@ class _BatchFilter:
         self.P = np.empty((n_missions, n, n))
         self.P[:] = P0
         self._rhs = np.empty((m, 1 + n + p), order="F")
+        self._zero_m = np.zeros(m)
+        self._HACT = np.ascontiguousarray(np.hstack([self._H.T, self._AC.T]))  # [Hᵀ, A_Cᵀ]
+        # B = [0; I] (integrator vehicles: the last N states are the positions): the Garone
+        # terms B (·) Bᵀ of the time update touch only that diagonal block (exactly: the
+        # other entries of the dense product are sums of zeros)
+        nq = n - big_n
+        self._sel = nq if (np.array_equal(self._B[nq:], np.eye(big_n))
+                           and not np.any(self._B[:nq])) else None
 
     def _mv(self, mat: np.ndarray, x: np.ndarray) -> np.ndarray:
         """``mat @ x[b]`` for every mission: one product per mission when ``exact`` (the
@@ -322,6 +330,7 @@ class _BatchFilter:
         self._R[:big_n, :big_n] += self._r_phi * np.eye(big_n)
         np.multiply(-self._fp_S, g[None, :], out=self._Sz[:n_p, :big_n])
         np.multiply(-self._fp_Rv, g[None, :], out=self._Sz[n:, :big_n])
+        self._HACT = np.ascontiguousarray(np.hstack([self._H.T, self._AC.T]))
 
     def _solve(self, sigma: np.ndarray, innov: np.ndarray, MYT: np.ndarray, step: int) -> np.ndarray:
         """``Σ⁻¹ [ε, (M; Y)ᵀ]`` as the single filter's ``dposv`` gives it; returns its transpose."""
@@ -337,9 +346,10 @@ class _BatchFilter:
         return sol.T
 
     def _own_step(
-        self, idx: np.ndarray, rows: np.ndarray, innov: np.ndarray, x: np.ndarray, t: int
+        self, P: np.ndarray, rows: np.ndarray, innov: np.ndarray, acx: np.ndarray, t: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The update of the missions ``idx`` that keep their own covariance, batched.
+        """The update of the missions that keep their own covariance ``P`` (k, n, n), batched
+        (``acx``: their ``A_C x̂⁻``).
 
         The single filter's Joseph-form update with the lost rows masked out, rewritten so
         that every product with a matrix the batch shares (``H``, ``A_C``, ``R``, ``S``) is
@@ -352,13 +362,13 @@ class _BatchFilter:
         sums, an explicit ``Σ⁻¹``), and do not depend on which missions share the batch: a
         stacked product computes each mission's rows with the same kernel in the same order.
 
-        Returns ``(A_C x̂⁻ + (M; Y) Σ⁻¹ ε, the p̂ variance, P⁰)`` of these missions.
+        Returns ``(A_C x̂⁻ + (M; Y) Σ⁻¹ ε, the p̂ variance, P⁰)`` of these missions; ``P⁰``
+        is exactly symmetric (the single filter's ``½ (P⁰ + P⁰ᵀ)`` leaves it unchanged).
         """
         n, m, p = self.n, self.m, self.p
         H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
-        k = idx.size
+        k = P.shape[0]
         a = rows.astype(float)
-        P = self.P[idx]  # (k, n, n), a copy
         Pf = P.reshape(k * n, n)
         # H P (P is symmetric): the stacked missions' rows times the shared Hᵀ, then A_Cᵀ
         HP = np.ascontiguousarray(_rows(Pf, H.T).reshape(k, n, m).transpose(0, 2, 1))
@@ -379,8 +389,8 @@ class _BatchFilter:
             ) from None
         gainT = np.matmul(np.linalg.inv(sigma), MYT)  # Σ⁻¹ (M; Y)ᵀ = ((M; Y) Σ⁻¹)ᵀ
         inn = np.where(rows, innov, 0.0)
-        pred = _rows(x, AC.T)
-        pred += np.matmul(inn[:, None, :], gainT)[:, 0, :]
+        pred = np.matmul(inn[:, None, :], gainT)[:, 0, :]
+        pred += acx
         KT = gainT[:, :, :n]  # (k, m, n)
         K = np.ascontiguousarray(KT.transpose(0, 2, 1))
         Kf = K.reshape(k * n, m)
@@ -404,6 +414,8 @@ class _BatchFilter:
         self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One step for every mission: update, command, predict. Returns (u, p̂, std) (B, N)."""
+        if not self.exact:
+            return self._step_batched(t, z_phi, z_q, sensor)
         big_n, n, m, p = self.N, self.n, self.m, self.p
         nb = self.B
         z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
@@ -436,47 +448,19 @@ class _BatchFilter:
             idx = np.flatnonzero(sh)
             xs = x[idx]
             pred = self._mv(AC, xs)
-            if not self.exact:  # the shared gain (M; Y) Σ⁻¹, applied to every innovation
-                solT = self._solve(sigma, np.zeros(m), MY.T, t)
-                gain = solT[1:]  # (M; Y) Σ⁻¹
-                pred += _rows(innov[idx], gain.T)
-            else:
-                # each mission's own solve Σ⁻¹ [ε, (M; Y)ᵀ] (the single filter's one dposv):
-                # its (M; Y) columns are the same for every mission (same Σ, same right-hand
-                # side, same position), and x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε) is its own product
-                MYT = MY.T
-                s0 = np.empty((idx.size, m))
-                for k, i in enumerate(idx.tolist()):
-                    solT = self._solve(sigma, innov[i], MYT, t)
-                    s0[k] = solT[0]
-                pred += np.matmul(MY, s0[:, :, None])[:, :, 0]
+            # each mission's own solve Σ⁻¹ [ε, (M; Y)ᵀ] (the single filter's one dposv):
+            # its (M; Y) columns are the same for every mission (same Σ, same right-hand
+            # side, same position), and x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε) is its own product
+            MYT = MY.T
+            s0 = np.empty((idx.size, m))
+            for k, i in enumerate(idx.tolist()):
+                solT = self._solve(sigma, innov[i], MYT, t)
+                s0[k] = solT[0]
+            pred += np.matmul(MY, s0[:, :, None])[:, :, 0]
             x0[idx] = pred[:, :n]
             p_hat[idx] = pred[:, n:]
-            K = solT[1 : 1 + n]
-            F = self._A - K @ H
-            P0 = F @ P @ F.T
-            P0 += self._Q
-            KS = K @ Sz[:n].T
-            P0 -= KS
-            P0 -= KS.T
-            P0 += K @ R @ K.T
-            P0 += P0.T
-            P0 *= 0.5
-            v = (ACP[n:] * self._Cy).sum(axis=1)
-            v += self._rv_diag
-            v -= (MY[n:] * solT[1 + n :]).sum(axis=1)
-            np.maximum(v, 0.0, out=v)
-            var[idx] = v
-            # applied control: x⁻ = x̂⁰ + B u (below); P⁻ = ½ (P⁰ + P⁰ᵀ)
-            self.P_shared = 0.5 * (P0 + P0.T)
-        if own.any() and not self.exact:
-            idx = np.flatnonzero(own)
-            pred, v, P0 = self._own_step(idx, rows[idx], innov[idx], x[idx], t)
-            x0[idx] = pred[:, :n]
-            p_hat[idx] = pred[:, n:]
-            var[idx] = v
-            self._P0_own = (idx, P0)
-        elif own.any():
+            var[idx] = self._advance_shared(P, ACP, MY, solT)
+        if own.any():
             idx = np.flatnonzero(own)
             a = rows[idx].astype(float)
             P = self.P[idx]
@@ -545,6 +529,139 @@ class _BatchFilter:
             Pn = P0 + np.matmul(Bm[None, :, :] * w[:, None, :], self._BT)
             self.P[idx] = 0.5 * (Pn + Pn.transpose(0, 2, 1))
         return u, p_hat, np.sqrt(np.maximum(var, 0.0))
+
+    def _advance_shared(
+        self, P: np.ndarray, ACP: np.ndarray, MY: np.ndarray, solT: np.ndarray
+    ) -> np.ndarray:
+        """The shared covariance's update by the single filter's operations (its Joseph form,
+        ``K`` from ``solT``), stored as ``P_shared``; returns the p̂ variance (p,)."""
+        n = self.n
+        H, R, Sz = self._H, self._R, self._Sz
+        K = solT[1 : 1 + n]
+        F = self._A - K @ H
+        P0 = F @ P @ F.T
+        P0 += self._Q
+        KS = K @ Sz[:n].T
+        P0 -= KS
+        P0 -= KS.T
+        P0 += K @ R @ K.T
+        P0 += P0.T
+        P0 *= 0.5
+        v = (ACP[n:] * self._Cy).sum(axis=1)
+        v += self._rv_diag
+        v -= (MY[n:] * solT[1 + n :]).sum(axis=1)
+        np.maximum(v, 0.0, out=v)
+        # applied control: x⁻ = x̂⁰ + B u; P⁻ = ½ (P⁰ + P⁰ᵀ)
+        self.P_shared = 0.5 * (P0 + P0.T)
+        return v
+
+    def _step_batched(
+        self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`step` with the batched arithmetic (``exact=False``).
+
+        ``[H x̂⁻, A_C x̂⁻]`` is one stacked product for every mission; the missions on the
+        shared covariance get ``A_C x̂⁻ + (M; Y) Σ⁻¹ ε`` (one shared gain), the others
+        :meth:`_own_step`. When every mission of the batch is on one side there is no gather
+        or scatter of rows. A mission's arithmetic depends only on its own history (which
+        side it is on), never on the other missions.
+        """
+        n, m, p = self.n, self.m, self.p
+        nb = self.B
+        z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
+        rows = np.concatenate([sensor, sensor], axis=1)
+        rows &= np.isfinite(z)
+        full = rows.all(axis=1)
+        if self._Gt is not None:
+            self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
+        H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
+        sh = self.shared
+        n_sh = 0
+        if self.can_share:
+            leaving = sh & ~full
+            if leaving.any():  # first loss: from now on the mission keeps its own covariance
+                self.P[leaving] = self.P_shared
+                sh &= full
+            n_sh = int(np.count_nonzero(sh))
+        hx = _rows(self.x, self._HACT)  # [H x̂⁻, A_C x̂⁻]
+        innov = z - hx[:, :m]
+        acx = hx[:, m:]
+        if n_sh:  # the shared covariance: one recursion and one gain for these missions
+            P = self.P_shared
+            PHt = P @ H.T
+            sigma = H @ PHt
+            sigma += R
+            ACP = AC @ P
+            MY = ACP @ H.T
+            MY += Sz
+            solT = self._solve(sigma, self._zero_m, MY.T, t)
+            gainT = solT[1:].T  # ((M; Y) Σ⁻¹)ᵀ
+            v_sh = self._advance_shared(P, ACP, MY, solT)
+        own_idx: np.ndarray | slice | None = None
+        if n_sh == nb:
+            pred = _rows(innov, gainT)
+            pred += acx
+            x0 = pred[:, :n]
+            p_hat = np.ascontiguousarray(pred[:, n:])
+            std = np.empty((nb, p))
+            std[:] = np.sqrt(v_sh)
+        elif n_sh == 0:
+            own_idx = slice(None)
+            pred, v, P0 = self._own_step(self.P, rows, innov, acx, t)
+            x0 = pred[:, :n]
+            p_hat = np.ascontiguousarray(pred[:, n:])
+            std = np.sqrt(v)
+        else:  # x̂⁰ in the same layout as above: a mission's numbers are its own
+            idx = np.flatnonzero(sh)
+            own_idx = np.flatnonzero(~sh)
+            pred = np.empty((nb, n + p))
+            var = np.empty((nb, p))
+            ps = _rows(innov[idx], gainT)
+            ps += acx[idx]
+            pred[idx] = ps
+            var[idx] = v_sh
+            po, v, P0 = self._own_step(self.P[own_idx], rows[own_idx], innov[own_idx],
+                                       acx[own_idx], t)
+            pred[own_idx] = po
+            var[own_idx] = v
+            x0 = pred[:, :n]
+            p_hat = np.ascontiguousarray(pred[:, n:])
+            std = np.sqrt(var)
+        # feedback u = −K_pred x̂⁰, saturated
+        u = _rows(x0, self._K.T)
+        np.negative(u, out=u)
+        if self._umax is not None:
+            np.clip(u, -self._umax, self._umax, out=u)
+        # time update (prior for the next step); the own covariances P⁰ are exactly
+        # symmetric, and so are the Garone terms below, so ½ (P + Pᵀ) would change nothing
+        Bm, sel = self._B, self._sel
+        if self.control == "applied":
+            self.x = x0 + _rows(u, Bm.T)
+        elif self.control == "all-or-none":
+            al = self.alpha
+            bu = _rows(u, Bm.T)
+            self.x = x0 + al * bu
+            c = al * (1.0 - al)
+            if sel is not None:
+                uo = bu[own_idx, sel:]
+                P0[:, sel:, sel:] += c * (uo[:, :, None] * uo[:, None, :])
+            else:
+                bo = bu[own_idx]
+                P0 += c * (bo[:, :, None] * bo[:, None, :])
+        else:
+            self.x = x0 + _rows(self.alpha * u, Bm.T)
+            uo = u[own_idx]
+            w = self.alpha_var * uo * uo
+            if sel is not None:
+                P0.reshape(P0.shape[0], n * n)[:, sel * (n + 1) :: n + 1] += w
+            else:
+                P0 += np.matmul(Bm[None, :, :] * w[:, None, :], self._BT)
+                P0 = 0.5 * (P0 + P0.transpose(0, 2, 1))
+        if isinstance(own_idx, slice):
+            self.P = P0
+        elif own_idx is not None:
+            self.P[own_idx] = P0
+        return u, p_hat, std
 
 
 def _diag_stack(d: np.ndarray) -> np.ndarray:
