@@ -182,6 +182,13 @@ class _Measure:
             self.kind = "bilinear"
             self.x, self.y = measures[0].x, measures[0].y
             self.clamped = np.zeros(len(measures), dtype=np.int64)
+            # each mission's field as one flat array (a view: BilinearField keeps it
+            # C-contiguous); a grid cell's four corners are at flat offsets 0, 1, nx, nx + 1
+            nx = self.x.size
+            self._flat = [np.ravel(m.phi) for m in measures]
+            self._plane = self.y.size * nx
+            self._corners = np.array([0, 1, nx, nx + 1])[:, None]  # (4, 1)
+            self._nx = nx
 
     def __call__(self, t: int, pos: np.ndarray) -> np.ndarray:
         if self.kind == "ramp":
@@ -201,25 +208,22 @@ class _Measure:
         qx = pos[..., 0]
         qy = pos[..., 1]
         x, y = self.x, self.y
-        cx = np.clip(qx, x[0], x[-1])
-        cy = np.clip(qy, y[0], y[-1])
+        # np.clip's numbers (a minimum of a maximum), without its per-call overhead
+        cx = np.minimum(np.maximum(qx, x[0]), x[-1])
+        cy = np.minimum(np.maximum(qy, y[0]), y[-1])
         self.clamped += np.count_nonzero((cx != qx) | (cy != qy), axis=1)
-        i = np.clip(np.searchsorted(x, cx, side="right") - 1, 0, x.size - 2)
-        j = np.clip(np.searchsorted(y, cy, side="right") - 1, 0, y.size - 2)
+        i = np.minimum(np.maximum(np.searchsorted(x, cx, side="right") - 1, 0), x.size - 2)
+        j = np.minimum(np.maximum(np.searchsorted(y, cy, side="right") - 1, 0), y.size - 2)
         s = (cx - x[i]) / (x[i + 1] - x[i])
         r = (cy - y[j]) / (y[j + 1] - y[j])
-        f00 = np.empty_like(s)
-        f01 = np.empty_like(s)
-        f10 = np.empty_like(s)
-        f11 = np.empty_like(s)
-        t = int(t)
-        for b, m in enumerate(self.measures):
-            f = m.phi[t]
-            jb, ib = j[b], i[b]
-            f00[b] = f[jb, ib]
-            f01[b] = f[jb, ib + 1]
-            f10[b] = f[jb + 1, ib]
-            f11[b] = f[jb + 1, ib + 1]
+        # the four corners φ[t, j, i], φ[t, j, i+1], φ[t, j+1, i], φ[t, j+1, i+1] of every
+        # vehicle: one gather per mission from its flat field, (B, 4, N)
+        at = int(t) * self._plane + j * self._nx + i  # (B, N) flat index of (t, j, i)
+        at = at[:, None, :] + self._corners
+        f = np.empty(at.shape)
+        for b, flat in enumerate(self._flat):
+            f[b] = flat[at[b]]
+        f00, f01, f10, f11 = f[:, 0], f[:, 1], f[:, 2], f[:, 3]
         return (1.0 - r) * ((1.0 - s) * f00 + s * f01) + r * ((1.0 - s) * f10 + s * f11)
 
     def finish(self) -> None:
@@ -833,18 +837,23 @@ def _fly_batch(
                   + np.matmul(B_q, ua[:, :, None])[:, :, 0] + w_q[t])
     measure.finish()
 
+    # each output mission-major, one copy per array for the whole batch; a mission's result
+    # holds read-only views of them (its rows: the same numbers as its own copies)
+    per_mission = {}
+    for key, arr in (("p_tilde_hat", p_hat), ("p_tilde_std", p_std), ("q_tilde", q_tilde),
+                     ("vehicle_xy", vehicle_xy), ("z_phi", z_phi), ("z_q", z_q),
+                     ("sensor_delivered", sensor), ("command_delivered", command),
+                     ("u_commanded", u_cmd), ("u_applied", u_app)):
+        major = np.ascontiguousarray(np.swapaxes(arr, 0, 1))
+        major.setflags(write=False)
+        per_mission[key] = major
     results = []
     for b, sc in enumerate(scenarios):
         truth_b = sc.truth_p_tilde
-        out = dict(
-            p_tilde=truth_b, p_tilde_hat=p_hat[:, b].copy(), p_tilde_std=p_std[:, b].copy(),
-            q_tilde=q_tilde[:, b].copy(), vehicle_xy=vehicle_xy[:, b].copy(),
-            truth_xy=sc.p_bar + sc.g_n * truth_b[:, :, None], z_phi=z_phi[:, b].copy(),
-            z_q=z_q[:, b].copy(), sensor_delivered=sensor[:, b].copy(),
-            command_delivered=command[:, b].copy(), u_commanded=u_cmd[:, b].copy(),
-            u_applied=u_app[:, b].copy(),
-        )
-        for v in out.values():
+        out = {key: major[b] for key, major in per_mission.items()}
+        out["p_tilde"] = truth_b
+        out["truth_xy"] = sc.p_bar + sc.g_n * truth_b[:, :, None]
+        for v in (truth_b, out["truth_xy"]):
             if v.flags.writeable:
                 v.setflags(write=False)
         results.append(MissionResult(config=configs[b], dt_s=sc.dt_s, **out))
