@@ -309,6 +309,8 @@ class _BatchFilter:
         self.P[:] = P0
         self._rhs = np.empty((m, 1 + n + p), order="F")
         self._zero_m = np.zeros(m)
+        self._HCyT = np.ascontiguousarray(np.hstack([self._H.T, self._Cy.T]))  # [Hᵀ, C_yᵀ]
+        self._S2 = 2.0 * self._Sz[:n]
         self._HACT = np.ascontiguousarray(np.hstack([self._H.T, self._AC.T]))  # [Hᵀ, A_Cᵀ]
         # B = [0; I] (integrator vehicles: the last N states are the positions): the Garone
         # terms B (·) Bᵀ of the time update touch only that diagonal block (exactly: the
@@ -335,6 +337,8 @@ class _BatchFilter:
         np.multiply(-self._fp_S, g[None, :], out=self._Sz[:n_p, :big_n])
         np.multiply(-self._fp_Rv, g[None, :], out=self._Sz[n:, :big_n])
         self._HACT = np.ascontiguousarray(np.hstack([self._H.T, self._AC.T]))
+        self._HCyT = np.ascontiguousarray(np.hstack([self._H.T, self._Cy.T]))
+        self._S2 = 2.0 * self._Sz[:n]
 
     def _solve(self, sigma: np.ndarray, innov: np.ndarray, MYT: np.ndarray, step: int) -> np.ndarray:
         """``Σ⁻¹ [ε, (M; Y)ᵀ]`` as the single filter's ``dposv`` gives it; returns its transpose."""
@@ -360,8 +364,9 @@ class _BatchFilter:
         one matrix product over the stacked missions, and per mission only what is its own:
         with ``D = diag(a)`` the delivered rows, ``Σ = D (H P Hᵀ + R) D + (I − D)``,
         ``(M; Y) = (A_C P Hᵀ + S_z) D``, the gain ``(M; Y) Σ⁻¹`` (zero on lost rows), and
-        ``P⁰ = F P Fᵀ + Q + (K R − S) Kᵀ − K Sᵀ``, ``F = A − K H`` (``K D = K``: the same
-        terms as the single filter's ``K R_D Kᵀ − K S_Dᵀ − S_D Kᵀ``). Each mission's numbers
+        ``P⁰ = ½ (X + Xᵀ)``, ``X = F P Fᵀ + Q + (K R − 2 S) Kᵀ``, ``F = A − K H`` (``K D = K``:
+        the same terms as the single filter's symmetrised
+        ``F P Fᵀ + Q + K R_D Kᵀ − K S_Dᵀ − S_D Kᵀ``). Each mission's numbers
         therefore equal :func:`~recorders.mission.run_mission`'s to round-off (regrouped
         sums, an explicit ``Σ⁻¹``), and do not depend on which missions share the batch: a
         stacked product computes each mission's rows with the same kernel in the same order.
@@ -374,8 +379,10 @@ class _BatchFilter:
         k = P.shape[0]
         a = rows.astype(float)
         Pf = P.reshape(k * n, n)
-        # H P (P is symmetric): the stacked missions' rows times the shared Hᵀ, then A_Cᵀ
-        HP = np.ascontiguousarray(_rows(Pf, H.T).reshape(k, n, m).transpose(0, 2, 1))
+        # [P Hᵀ, P C_yᵀ]: the stacked missions' rows times the shared [Hᵀ, C_yᵀ]; H P is the
+        # transpose of the first (P is symmetric), times Hᵀ and A_Cᵀ next
+        X = _rows(Pf, self._HCyT).reshape(k, n, m + p)
+        HP = np.ascontiguousarray(X[:, :, :m].transpose(0, 2, 1))
         HPf = HP.reshape(k * m, n)
         sigma = _rows(HPf, H.T).reshape(k, m, m)
         sigma += R
@@ -399,16 +406,14 @@ class _BatchFilter:
         K = np.ascontiguousarray(KT.transpose(0, 2, 1))
         Kf = K.reshape(k * n, m)
         F = self._A - _rows(Kf, H).reshape(k, n, n)
-        FT = np.ascontiguousarray(F.transpose(0, 2, 1))
-        P0 = np.matmul(np.matmul(F, P), FT)
+        P0 = np.matmul(np.matmul(F, P), F.transpose(0, 2, 1))
         P0 += self._Q
         V = _rows(Kf, R).reshape(k, n, m)
-        V -= Sz[:n]
+        V -= self._S2  # (K R − 2 S) Kᵀ, symmetrised below: K R Kᵀ − S Kᵀ − K Sᵀ
         P0 += np.matmul(V, KT)
-        P0 -= _rows(Kf, Sz[:n].T).reshape(k, n, n)
         P0 += P0.transpose(0, 2, 1)
         P0 *= 0.5
-        v = (_rows(Pf, self._Cy.T).reshape(k, n, p) * self._Cy.T).sum(axis=1)  # diag(Cy P Cyᵀ)
+        v = np.einsum("kji,ij->ki", X[:, :, m:], self._Cy)  # diag(C_y P C_yᵀ)
         v += self._rv_diag
         v -= (MYT[:, :, n:] * gainT[:, :, n:]).sum(axis=1)  # diag(Y Σ⁻¹ Yᵀ)
         np.maximum(v, 0.0, out=v)
