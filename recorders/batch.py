@@ -560,8 +560,9 @@ class _BatchFilter:
         v += self._rv_diag
         v -= (MY[n:] * solT[1 + n :]).sum(axis=1)
         np.maximum(v, 0.0, out=v)
-        # applied control: x⁻ = x̂⁰ + B u; P⁻ = ½ (P⁰ + P⁰ᵀ)
-        self.P_shared = 0.5 * (P0 + P0.T)
+        # applied control: x⁻ = x̂⁰ + B u; P⁻ = ½ (P⁰ + P⁰ᵀ) is P⁰ itself, exactly symmetric
+        # already (each entry of P⁰ + P⁰ᵀ is the same sum as its mirror's)
+        self.P_shared = P0
         return v
 
     def _step_batched(
