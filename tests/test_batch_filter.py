@@ -170,3 +170,19 @@ def test_results_are_read_only_and_each_mission_s_own(sc):
         for f in FIELDS:
             np.testing.assert_array_equal(getattr(r, f), getattr(alone, f), err_msg=f)
     assert not np.array_equal(res[0].z_phi, res[1].z_phi)
+
+
+def test_an_indefinite_innovation_covariance_is_named(sc):
+    """The own-covariance update refuses an indefinite Σ as the single filter's dposv does."""
+    from pursuit_replay.errors import PursuitError
+
+    d = _design(sc, "naive")
+    f = _BatchFilter(d, sc.G, 2)
+    n, m, p = f.n, f.m, f.p
+    P = np.stack([d.system.stationary_prior(), -1e3 * np.eye(n)])  # the second: indefinite
+    rows = np.ones((2, m), dtype=bool)
+    with pytest.raises(PursuitError, match="step 7: the innovation covariance Σ is not positive"):
+        f._own_step(P, rows, np.zeros((2, m)), np.zeros((2, n + p)), 7)
+    pred, v, P0 = f._own_step(P[:1], rows[:1], np.zeros((1, m)), np.zeros((1, n + p)), 7)
+    np.testing.assert_array_equal(P0[0], P0[0].T)  # exactly symmetric: the time update does not re-symmetrise it
+    assert np.all(np.linalg.eigvalsh(P0[0]) > 0)
