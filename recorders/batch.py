@@ -401,7 +401,7 @@ class _BatchFilter:
         # Σ⁻¹ (M; Y)ᵀ = ((M; Y) Σ⁻¹)ᵀ: one LAPACK dposv per mission (Cholesky and solve, the
         # single filter's positive-definiteness check): fewer passes than a stacked Cholesky,
         # inverse and product
-        gainT = np.empty_like(MYT)
+        gain = np.empty((k, n + p, m))  # (M; Y) Σ⁻¹ (each solution's transpose: C order)
         for b in range(k):
             _, sol, info = _dposv(sigma[b], MYT[b])
             if info != 0:
@@ -409,12 +409,13 @@ class _BatchFilter:
                     f"estimator step {t}: the innovation covariance Σ is not positive "
                     f"definite (LAPACK dposv info={info}); check R_phi, R_q and the model noise"
                 )
-            gainT[b] = sol
+            gain[b] = sol.T
+        gainT = gain.transpose(0, 2, 1)
         inn = np.where(rows, innov, 0.0)
         pred = np.matmul(inn[:, None, :], gainT)[:, 0, :]
         pred += acx
         KT = gainT[:, :, :n]  # (k, m, n)
-        K = np.ascontiguousarray(KT.transpose(0, 2, 1))
+        K = np.ascontiguousarray(gain[:, :n])
         Kf = K.reshape(k * n, m)
         F = self._A - _rows(Kf, H).reshape(k, n, n)
         P0 = np.matmul(np.matmul(F, P), F.transpose(0, 2, 1))
@@ -426,7 +427,7 @@ class _BatchFilter:
         P0 *= 0.5
         v = np.einsum("kji,ij->ki", X[:, :, m:], self._Cy)  # diag(C_y P C_yᵀ)
         v += self._rv_diag
-        v -= (MYT[:, :, n:] * gainT[:, :, n:]).sum(axis=1)  # diag(Y Σ⁻¹ Yᵀ)
+        v -= np.einsum("kij,kji->kj", MYT[:, :, n:], gain[:, n:])  # diag(Y Σ⁻¹ Yᵀ)
         np.maximum(v, 0.0, out=v)
         return pred, v, P0
 
