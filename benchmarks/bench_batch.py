@@ -166,9 +166,11 @@ def _lossy_floor(sc: Any, design: Any, per_mission_ms: float) -> dict[str, Any]:
     formulation, beside the measured batched lossy mission."""
     s = design.system
     n, m, p = s.n_states, int(s.H.shape[0]), int(s.Cy.shape[0])
-    flops = (2 * n * n * m + 2 * m * m * n + 2 * m * n * (n + p) + m**3 / 3 + 2 * m**3
-             + 2 * m * m * (n + p) + 2 * m * (n + p) + 3 * 2 * n * m * n + 2 * 2 * n**3
-             + 2 * n * m * m + 2 * n * n * p)
+    # [P Hᵀ, P C_yᵀ], H P Hᵀ, H P A_Cᵀ, Cholesky, Σ⁻¹, Σ⁻¹ (M; Y)ᵀ, A_C x̂ + gain ε,
+    # K H and (K R − 2S) Kᵀ, F P Fᵀ, K R
+    flops = (2 * n * n * (m + p) + 2 * m * m * n + 2 * m * n * (n + p) + m**3 / 3 + 2 * m**3
+             + 2 * m * m * (n + p) + 2 * m * (n + p) + 2 * 2 * n * m * n + 2 * 2 * n**3
+             + 2 * n * m * m)
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(64, n, n)), rng.normal(size=(64, n, n))
     best = min(_cpu(lambda: [np.matmul(a, b) for _ in range(50)]) for _ in range(3))

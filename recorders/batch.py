@@ -20,11 +20,12 @@ What each mission computes is what :func:`recorders.mission.run_mission` compute
 Two arithmetics. By default (``exact=False``) the batch groups the filter's sums for speed:
 every product with a matrix the batch shares (``H``, ``A_C``, ``R``, ``S``, the feedback and
 input matrices) is one matrix product over the stacked missions' rows (``[H x̂⁻, A_C x̂⁻]`` one
-product, ``[P Hᵀ, P C_yᵀ]`` another), each mission with its own covariance solves
-``Σ [·] = (M; Y)ᵀ`` with one LAPACK ``dposv`` (its Cholesky factorisation is the single filter's
-positive-definiteness check), its Joseph form is symmetrised once (``(K R − 2S) Kᵀ`` carries
-``− S Kᵀ − K Sᵀ``; the result is exactly symmetric, so the time update does not symmetrise it
-again), and lossless missions apply one shared gain (below). With integrator vehicles
+product, ``[P Hᵀ, P C_yᵀ]`` another), the innovation covariances of the missions with their
+own covariance are inverted together (``numpy.linalg.inv`` on the ``(k, m, m)`` stack, after a
+stacked Cholesky factorisation as the positive-definiteness check), their Joseph form is
+symmetrised once (``(K R − 2S) Kᵀ`` carries ``− S Kᵀ − K Sᵀ``; the result is exactly
+symmetric, so the time update does not symmetrise it again), and lossless missions apply one
+shared gain (below). With integrator vehicles
 (``B = [0; I]``) the Garone terms ``B (·) Bᵀ`` of the uncertain-control prior are added to the
 positions' diagonal block only — the dense product's other entries are sums of exact zeros, so
 the numbers are the same. The numbers equal :func:`~recorders.mission.run_mission`'s to
@@ -32,9 +33,10 @@ round-off (relative ≲ T·n·κ(Σ)·ε; tests/test_batch.py checks every contr
 against that bound) and, because a stacked product computes each mission's rows with the same
 kernel in the same order (row counts padded to a multiple of 8, see :func:`_rows`) and a
 mission's arithmetic depends only on its own history (shared or own covariance), they do not
-depend on the batch size or on the other missions of the batch. ``exact=True`` evaluates the single filter's operations in its
-order instead — each product a stacked ``matmul`` whose per-mission product is the single
-mission's BLAS call, the innovation solve one LAPACK ``dposv`` per mission — and gives
+depend on the batch size or on the other missions of the batch. ``exact=True`` evaluates the
+single filter's operations in its order instead — each product a stacked ``matmul`` whose
+per-mission product is the single mission's BLAS call, the innovation solve one LAPACK
+``dposv`` per mission — and gives
 :func:`~recorders.mission.run_mission`'s numbers (and :class:`~recorders.recorder.MissionRecorder`'s
 log bytes) bit for bit, at about half the speed.
 
@@ -398,24 +400,19 @@ class _BatchFilter:
         sigma *= a[:, :, None] * a[:, None, :]
         sigma.reshape(k, m * m)[:, :: m + 1] += 1.0 - a
         MYT *= a[:, :, None]
-        # Σ⁻¹ (M; Y)ᵀ = ((M; Y) Σ⁻¹)ᵀ: one LAPACK dposv per mission (Cholesky and solve, the
-        # single filter's positive-definiteness check): fewer passes than a stacked Cholesky,
-        # inverse and product
-        gain = np.empty((k, n + p, m))  # (M; Y) Σ⁻¹ (each solution's transpose: C order)
-        for b in range(k):
-            _, sol, info = _dposv(sigma[b], MYT[b])
-            if info != 0:
-                raise PursuitError(
-                    f"estimator step {t}: the innovation covariance Σ is not positive "
-                    f"definite (LAPACK dposv info={info}); check R_phi, R_q and the model noise"
-                )
-            gain[b] = sol.T
-        gainT = gain.transpose(0, 2, 1)
+        try:
+            np.linalg.cholesky(sigma)  # the single filter's positive-definiteness check
+        except np.linalg.LinAlgError:
+            raise PursuitError(
+                f"estimator step {t}: the innovation covariance Σ is not positive definite "
+                f"(Cholesky failed); check R_phi, R_q and the model noise"
+            ) from None
+        gainT = np.matmul(np.linalg.inv(sigma), MYT)  # Σ⁻¹ (M; Y)ᵀ = ((M; Y) Σ⁻¹)ᵀ
         inn = np.where(rows, innov, 0.0)
         pred = np.matmul(inn[:, None, :], gainT)[:, 0, :]
         pred += acx
         KT = gainT[:, :, :n]  # (k, m, n)
-        K = np.ascontiguousarray(gain[:, :n])
+        K = np.ascontiguousarray(KT.transpose(0, 2, 1))
         Kf = K.reshape(k * n, m)
         F = self._A - _rows(Kf, H).reshape(k, n, n)
         P0 = np.matmul(np.matmul(F, P), F.transpose(0, 2, 1))
@@ -427,7 +424,7 @@ class _BatchFilter:
         P0 *= 0.5
         v = np.einsum("kji,ij->ki", X[:, :, m:], self._Cy)  # diag(C_y P C_yᵀ)
         v += self._rv_diag
-        v -= np.einsum("kij,kji->kj", MYT[:, :, n:], gain[:, n:])  # diag(Y Σ⁻¹ Yᵀ)
+        v -= np.einsum("kij,kij->kj", MYT[:, :, n:], gainT[:, :, n:])  # diag(Y Σ⁻¹ Yᵀ)
         np.maximum(v, 0.0, out=v)
         return pred, v, P0
 

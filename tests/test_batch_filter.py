@@ -173,7 +173,8 @@ def test_results_are_read_only_and_each_mission_s_own(sc):
 
 
 def test_an_indefinite_innovation_covariance_is_named(sc):
-    """The own-covariance update refuses an indefinite Σ as the single filter's dposv does."""
+    """The own-covariance update refuses an indefinite Σ (its Cholesky check), as the single
+    filter's dposv does."""
     from pursuit_replay.errors import PursuitError
 
     d = _design(sc, "naive")
