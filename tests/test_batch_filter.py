@@ -15,6 +15,7 @@ import pytest
 from scipy.interpolate import RegularGridInterpolator
 
 import recorders.batch as batch_module
+from pursuit_replay.errors import PursuitError
 from recorders.batch import _BatchFilter, _Measure, run_batch
 from recorders.controllers import design_controller
 from recorders.mission import run_mission
@@ -175,8 +176,6 @@ def test_results_are_read_only_and_each_mission_s_own(sc):
 def test_an_indefinite_innovation_covariance_is_named(sc):
     """The own-covariance update refuses an indefinite Σ (its Cholesky check), as the single
     filter's dposv does."""
-    from pursuit_replay.errors import PursuitError
-
     d = _design(sc, "naive")
     f = _BatchFilter(d, sc.G, 2)
     n, m, p = f.n, f.m, f.p
@@ -185,5 +184,6 @@ def test_an_indefinite_innovation_covariance_is_named(sc):
     with pytest.raises(PursuitError, match="step 7: the innovation covariance Σ is not positive"):
         f._own_step(P, rows, np.zeros((2, m)), np.zeros((2, n + p)), 7)
     pred, v, P0 = f._own_step(P[:1], rows[:1], np.zeros((1, m)), np.zeros((1, n + p)), 7)
-    np.testing.assert_array_equal(P0[0], P0[0].T)  # exactly symmetric: the time update does not re-symmetrise it
+    # exactly symmetric: the time update does not re-symmetrise it
+    np.testing.assert_array_equal(P0[0], P0[0].T)
     assert np.all(np.linalg.eigvalsh(P0[0]) > 0)
