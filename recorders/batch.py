@@ -19,17 +19,24 @@ What each mission computes is what :func:`recorders.mission.run_mission` compute
 
 Two arithmetics. By default (``exact=False``) the batch groups the filter's sums for speed:
 every product with a matrix the batch shares (``H``, ``A_C``, ``R``, ``S``, the feedback and
-input matrices) is one matrix product over the stacked missions' rows, the innovation
-covariances of the missions with their own covariance are inverted together
-(``numpy.linalg.inv`` on the ``(k, m, m)`` stack, after a stacked Cholesky factorisation as the
-positive-definiteness check), and lossless missions apply one shared gain (below). The numbers
-equal :func:`~recorders.mission.run_mission`'s to round-off (relative ≲ T·n·κ(Σ)·ε;
-tests/test_batch.py checks every controller and channel against that bound) and, because a
-stacked product computes each mission's rows with the same kernel in the same order (row counts
-padded to a multiple of 8, see :func:`_rows`), they do not depend on the batch size or on the
-other missions of the batch. ``exact=True`` evaluates the single filter's operations in its
-order instead — each product a stacked ``matmul`` whose per-mission product is the single
-mission's BLAS call, the innovation solve one LAPACK ``dposv`` per mission — and gives
+input matrices) is one matrix product over the stacked missions' rows (``[H x̂⁻, A_C x̂⁻]`` one
+product, ``[P Hᵀ, P C_yᵀ]`` another), the innovation covariances of the missions with their
+own covariance are inverted together (``numpy.linalg.inv`` on the ``(k, m, m)`` stack, after a
+stacked Cholesky factorisation as the positive-definiteness check), their Joseph form is
+symmetrised once (``(K R − 2S) Kᵀ`` carries ``− S Kᵀ − K Sᵀ``; the result is exactly
+symmetric, so the time update does not symmetrise it again), and lossless missions apply one
+shared gain (below). With integrator vehicles
+(``B = [0; I]``) the Garone terms ``B (·) Bᵀ`` of the uncertain-control prior are added to the
+positions' diagonal block only — the dense product's other entries are sums of exact zeros, so
+the numbers are the same. The numbers equal :func:`~recorders.mission.run_mission`'s to
+round-off (relative ≲ T·n·κ(Σ)·ε; tests/test_batch.py checks every controller and channel
+against that bound) and, because a stacked product computes each mission's rows with the same
+kernel in the same order (row counts padded to a multiple of 8, see :func:`_rows`) and a
+mission's arithmetic depends only on its own history (shared or own covariance), they do not
+depend on the batch size or on the other missions of the batch. ``exact=True`` evaluates the
+single filter's operations in its order instead — each product a stacked ``matmul`` whose
+per-mission product is the single mission's BLAS call, the innovation solve one LAPACK
+``dposv`` per mission — and gives
 :func:`~recorders.mission.run_mission`'s numbers (and :class:`~recorders.recorder.MissionRecorder`'s
 log bytes) bit for bit, at about half the speed.
 
@@ -46,6 +53,8 @@ Batch size and memory. A batch holds, per mission, its pre-drawn streams and out
 ``14 · T · N`` floats: 160 kB for the chained mass) and, for missions off the shared covariance,
 ``P`` and a few ``n × n`` temporaries. :func:`batch_size_for` picks the batch size that keeps
 this under a memory budget (default :data:`DEFAULT_MEMORY_BYTES`); ``batch_size`` sets it.
+A batch's results are read-only views of one mission-major copy of each output (a result kept
+alone keeps its batch's copy alive).
 
 References
 ----------
@@ -182,6 +191,13 @@ class _Measure:
             self.kind = "bilinear"
             self.x, self.y = measures[0].x, measures[0].y
             self.clamped = np.zeros(len(measures), dtype=np.int64)
+            # each mission's field as one flat array (a view: BilinearField keeps it
+            # C-contiguous); a grid cell's four corners are at flat offsets 0, 1, nx, nx + 1
+            nx = self.x.size
+            self._flat = [np.ravel(m.phi) for m in measures]
+            self._plane = self.y.size * nx
+            self._corners = np.array([0, 1, nx, nx + 1])[:, None]  # (4, 1)
+            self._nx = nx
 
     def __call__(self, t: int, pos: np.ndarray) -> np.ndarray:
         if self.kind == "ramp":
@@ -201,25 +217,22 @@ class _Measure:
         qx = pos[..., 0]
         qy = pos[..., 1]
         x, y = self.x, self.y
-        cx = np.clip(qx, x[0], x[-1])
-        cy = np.clip(qy, y[0], y[-1])
+        # np.clip's numbers (a minimum of a maximum), without its per-call overhead
+        cx = np.minimum(np.maximum(qx, x[0]), x[-1])
+        cy = np.minimum(np.maximum(qy, y[0]), y[-1])
         self.clamped += np.count_nonzero((cx != qx) | (cy != qy), axis=1)
-        i = np.clip(np.searchsorted(x, cx, side="right") - 1, 0, x.size - 2)
-        j = np.clip(np.searchsorted(y, cy, side="right") - 1, 0, y.size - 2)
+        i = np.minimum(np.maximum(np.searchsorted(x, cx, side="right") - 1, 0), x.size - 2)
+        j = np.minimum(np.maximum(np.searchsorted(y, cy, side="right") - 1, 0), y.size - 2)
         s = (cx - x[i]) / (x[i + 1] - x[i])
         r = (cy - y[j]) / (y[j + 1] - y[j])
-        f00 = np.empty_like(s)
-        f01 = np.empty_like(s)
-        f10 = np.empty_like(s)
-        f11 = np.empty_like(s)
-        t = int(t)
-        for b, m in enumerate(self.measures):
-            f = m.phi[t]
-            jb, ib = j[b], i[b]
-            f00[b] = f[jb, ib]
-            f01[b] = f[jb, ib + 1]
-            f10[b] = f[jb + 1, ib]
-            f11[b] = f[jb + 1, ib + 1]
+        # the four corners φ[t, j, i], φ[t, j, i+1], φ[t, j+1, i], φ[t, j+1, i+1] of every
+        # vehicle: one gather per mission from its flat field, (B, 4, N)
+        at = int(t) * self._plane + j * self._nx + i  # (B, N) flat index of (t, j, i)
+        at = at[:, None, :] + self._corners
+        f = np.empty(at.shape)
+        for b, flat in enumerate(self._flat):
+            f[b] = flat[at[b]]
+        f00, f01, f10, f11 = f[:, 0], f[:, 1], f[:, 2], f[:, 3]
         return (1.0 - r) * ((1.0 - s) * f00 + s * f01) + r * ((1.0 - s) * f10 + s * f11)
 
     def finish(self) -> None:
@@ -304,6 +317,16 @@ class _BatchFilter:
         self.P = np.empty((n_missions, n, n))
         self.P[:] = P0
         self._rhs = np.empty((m, 1 + n + p), order="F")
+        self._zero_m = np.zeros(m)
+        self._HCyT = np.ascontiguousarray(np.hstack([self._H.T, self._Cy.T]))  # [Hᵀ, C_yᵀ]
+        self._S2 = 2.0 * self._Sz[:n]
+        self._HACT = np.ascontiguousarray(np.hstack([self._H.T, self._AC.T]))  # [Hᵀ, A_Cᵀ]
+        # B = [0; I] (integrator vehicles: the last N states are the positions): the Garone
+        # terms B (·) Bᵀ of the time update touch only that diagonal block (exactly: the
+        # other entries of the dense product are sums of zeros)
+        nq = n - big_n
+        self._sel = nq if (np.array_equal(self._B[nq:], np.eye(big_n))
+                           and not np.any(self._B[:nq])) else None
 
     def _mv(self, mat: np.ndarray, x: np.ndarray) -> np.ndarray:
         """``mat @ x[b]`` for every mission: one product per mission when ``exact`` (the
@@ -322,6 +345,9 @@ class _BatchFilter:
         self._R[:big_n, :big_n] += self._r_phi * np.eye(big_n)
         np.multiply(-self._fp_S, g[None, :], out=self._Sz[:n_p, :big_n])
         np.multiply(-self._fp_Rv, g[None, :], out=self._Sz[n:, :big_n])
+        self._HACT = np.ascontiguousarray(np.hstack([self._H.T, self._AC.T]))
+        self._HCyT = np.ascontiguousarray(np.hstack([self._H.T, self._Cy.T]))
+        self._S2 = 2.0 * self._Sz[:n]
 
     def _solve(self, sigma: np.ndarray, innov: np.ndarray, MYT: np.ndarray, step: int) -> np.ndarray:
         """``Σ⁻¹ [ε, (M; Y)ᵀ]`` as the single filter's ``dposv`` gives it; returns its transpose."""
@@ -337,31 +363,35 @@ class _BatchFilter:
         return sol.T
 
     def _own_step(
-        self, idx: np.ndarray, rows: np.ndarray, innov: np.ndarray, x: np.ndarray, t: int
+        self, P: np.ndarray, rows: np.ndarray, innov: np.ndarray, acx: np.ndarray, t: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The update of the missions ``idx`` that keep their own covariance, batched.
+        """The update of the missions that keep their own covariance ``P`` (k, n, n), batched
+        (``acx``: their ``A_C x̂⁻``).
 
         The single filter's Joseph-form update with the lost rows masked out, rewritten so
         that every product with a matrix the batch shares (``H``, ``A_C``, ``R``, ``S``) is
         one matrix product over the stacked missions, and per mission only what is its own:
         with ``D = diag(a)`` the delivered rows, ``Σ = D (H P Hᵀ + R) D + (I − D)``,
         ``(M; Y) = (A_C P Hᵀ + S_z) D``, the gain ``(M; Y) Σ⁻¹`` (zero on lost rows), and
-        ``P⁰ = F P Fᵀ + Q + (K R − S) Kᵀ − K Sᵀ``, ``F = A − K H`` (``K D = K``: the same
-        terms as the single filter's ``K R_D Kᵀ − K S_Dᵀ − S_D Kᵀ``). Each mission's numbers
+        ``P⁰ = ½ (X + Xᵀ)``, ``X = F P Fᵀ + Q + (K R − 2 S) Kᵀ``, ``F = A − K H`` (``K D = K``:
+        the same terms as the single filter's symmetrised
+        ``F P Fᵀ + Q + K R_D Kᵀ − K S_Dᵀ − S_D Kᵀ``). Each mission's numbers
         therefore equal :func:`~recorders.mission.run_mission`'s to round-off (regrouped
         sums, an explicit ``Σ⁻¹``), and do not depend on which missions share the batch: a
         stacked product computes each mission's rows with the same kernel in the same order.
 
-        Returns ``(A_C x̂⁻ + (M; Y) Σ⁻¹ ε, the p̂ variance, P⁰)`` of these missions.
+        Returns ``(A_C x̂⁻ + (M; Y) Σ⁻¹ ε, the p̂ variance, P⁰)`` of these missions; ``P⁰``
+        is exactly symmetric (the single filter's ``½ (P⁰ + P⁰ᵀ)`` leaves it unchanged).
         """
         n, m, p = self.n, self.m, self.p
         H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
-        k = idx.size
+        k = P.shape[0]
         a = rows.astype(float)
-        P = self.P[idx]  # (k, n, n), a copy
         Pf = P.reshape(k * n, n)
-        # H P (P is symmetric): the stacked missions' rows times the shared Hᵀ, then A_Cᵀ
-        HP = np.ascontiguousarray(_rows(Pf, H.T).reshape(k, n, m).transpose(0, 2, 1))
+        # [P Hᵀ, P C_yᵀ]: the stacked missions' rows times the shared [Hᵀ, C_yᵀ]; H P is the
+        # transpose of the first (P is symmetric), times Hᵀ and A_Cᵀ next
+        X = _rows(Pf, self._HCyT).reshape(k, n, m + p)
+        HP = np.ascontiguousarray(X[:, :, :m].transpose(0, 2, 1))
         HPf = HP.reshape(k * m, n)
         sigma = _rows(HPf, H.T).reshape(k, m, m)
         sigma += R
@@ -379,24 +409,22 @@ class _BatchFilter:
             ) from None
         gainT = np.matmul(np.linalg.inv(sigma), MYT)  # Σ⁻¹ (M; Y)ᵀ = ((M; Y) Σ⁻¹)ᵀ
         inn = np.where(rows, innov, 0.0)
-        pred = _rows(x, AC.T)
-        pred += np.matmul(inn[:, None, :], gainT)[:, 0, :]
+        pred = np.matmul(inn[:, None, :], gainT)[:, 0, :]
+        pred += acx
         KT = gainT[:, :, :n]  # (k, m, n)
         K = np.ascontiguousarray(KT.transpose(0, 2, 1))
         Kf = K.reshape(k * n, m)
         F = self._A - _rows(Kf, H).reshape(k, n, n)
-        FT = np.ascontiguousarray(F.transpose(0, 2, 1))
-        P0 = np.matmul(np.matmul(F, P), FT)
+        P0 = np.matmul(np.matmul(F, P), F.transpose(0, 2, 1))
         P0 += self._Q
         V = _rows(Kf, R).reshape(k, n, m)
-        V -= Sz[:n]
+        V -= self._S2  # (K R − 2 S) Kᵀ, symmetrised below: K R Kᵀ − S Kᵀ − K Sᵀ
         P0 += np.matmul(V, KT)
-        P0 -= _rows(Kf, Sz[:n].T).reshape(k, n, n)
         P0 += P0.transpose(0, 2, 1)
         P0 *= 0.5
-        v = (_rows(Pf, self._Cy.T).reshape(k, n, p) * self._Cy.T).sum(axis=1)  # diag(Cy P Cyᵀ)
+        v = np.einsum("kji,ij->ki", X[:, :, m:], self._Cy)  # diag(C_y P C_yᵀ)
         v += self._rv_diag
-        v -= (MYT[:, :, n:] * gainT[:, :, n:]).sum(axis=1)  # diag(Y Σ⁻¹ Yᵀ)
+        v -= np.einsum("kij,kij->kj", MYT[:, :, n:], gainT[:, :, n:])  # diag(Y Σ⁻¹ Yᵀ)
         np.maximum(v, 0.0, out=v)
         return pred, v, P0
 
@@ -404,6 +432,8 @@ class _BatchFilter:
         self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One step for every mission: update, command, predict. Returns (u, p̂, std) (B, N)."""
+        if not self.exact:
+            return self._step_batched(t, z_phi, z_q, sensor)
         big_n, n, m, p = self.N, self.n, self.m, self.p
         nb = self.B
         z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
@@ -436,47 +466,19 @@ class _BatchFilter:
             idx = np.flatnonzero(sh)
             xs = x[idx]
             pred = self._mv(AC, xs)
-            if not self.exact:  # the shared gain (M; Y) Σ⁻¹, applied to every innovation
-                solT = self._solve(sigma, np.zeros(m), MY.T, t)
-                gain = solT[1:]  # (M; Y) Σ⁻¹
-                pred += _rows(innov[idx], gain.T)
-            else:
-                # each mission's own solve Σ⁻¹ [ε, (M; Y)ᵀ] (the single filter's one dposv):
-                # its (M; Y) columns are the same for every mission (same Σ, same right-hand
-                # side, same position), and x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε) is its own product
-                MYT = MY.T
-                s0 = np.empty((idx.size, m))
-                for k, i in enumerate(idx.tolist()):
-                    solT = self._solve(sigma, innov[i], MYT, t)
-                    s0[k] = solT[0]
-                pred += np.matmul(MY, s0[:, :, None])[:, :, 0]
+            # each mission's own solve Σ⁻¹ [ε, (M; Y)ᵀ] (the single filter's one dposv):
+            # its (M; Y) columns are the same for every mission (same Σ, same right-hand
+            # side, same position), and x̂⁰ = A_C x̂⁻ + M (Σ⁻¹ ε) is its own product
+            MYT = MY.T
+            s0 = np.empty((idx.size, m))
+            for k, i in enumerate(idx.tolist()):
+                solT = self._solve(sigma, innov[i], MYT, t)
+                s0[k] = solT[0]
+            pred += np.matmul(MY, s0[:, :, None])[:, :, 0]
             x0[idx] = pred[:, :n]
             p_hat[idx] = pred[:, n:]
-            K = solT[1 : 1 + n]
-            F = self._A - K @ H
-            P0 = F @ P @ F.T
-            P0 += self._Q
-            KS = K @ Sz[:n].T
-            P0 -= KS
-            P0 -= KS.T
-            P0 += K @ R @ K.T
-            P0 += P0.T
-            P0 *= 0.5
-            v = (ACP[n:] * self._Cy).sum(axis=1)
-            v += self._rv_diag
-            v -= (MY[n:] * solT[1 + n :]).sum(axis=1)
-            np.maximum(v, 0.0, out=v)
-            var[idx] = v
-            # applied control: x⁻ = x̂⁰ + B u (below); P⁻ = ½ (P⁰ + P⁰ᵀ)
-            self.P_shared = 0.5 * (P0 + P0.T)
-        if own.any() and not self.exact:
-            idx = np.flatnonzero(own)
-            pred, v, P0 = self._own_step(idx, rows[idx], innov[idx], x[idx], t)
-            x0[idx] = pred[:, :n]
-            p_hat[idx] = pred[:, n:]
-            var[idx] = v
-            self._P0_own = (idx, P0)
-        elif own.any():
+            var[idx] = self._advance_shared(P, ACP, MY, solT)
+        if own.any():
             idx = np.flatnonzero(own)
             a = rows[idx].astype(float)
             P = self.P[idx]
@@ -545,6 +547,140 @@ class _BatchFilter:
             Pn = P0 + np.matmul(Bm[None, :, :] * w[:, None, :], self._BT)
             self.P[idx] = 0.5 * (Pn + Pn.transpose(0, 2, 1))
         return u, p_hat, np.sqrt(np.maximum(var, 0.0))
+
+    def _advance_shared(
+        self, P: np.ndarray, ACP: np.ndarray, MY: np.ndarray, solT: np.ndarray
+    ) -> np.ndarray:
+        """The shared covariance's update by the single filter's operations (its Joseph form,
+        ``K`` from ``solT``), stored as ``P_shared``; returns the p̂ variance (p,)."""
+        n = self.n
+        H, R, Sz = self._H, self._R, self._Sz
+        K = solT[1 : 1 + n]
+        F = self._A - K @ H
+        P0 = F @ P @ F.T
+        P0 += self._Q
+        KS = K @ Sz[:n].T
+        P0 -= KS
+        P0 -= KS.T
+        P0 += K @ R @ K.T
+        P0 += P0.T
+        P0 *= 0.5
+        v = (ACP[n:] * self._Cy).sum(axis=1)
+        v += self._rv_diag
+        v -= (MY[n:] * solT[1 + n :]).sum(axis=1)
+        np.maximum(v, 0.0, out=v)
+        # applied control: x⁻ = x̂⁰ + B u; P⁻ = ½ (P⁰ + P⁰ᵀ) is P⁰ itself, exactly symmetric
+        # already (each entry of P⁰ + P⁰ᵀ is the same sum as its mirror's)
+        self.P_shared = P0
+        return v
+
+    def _step_batched(
+        self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`step` with the batched arithmetic (``exact=False``).
+
+        ``[H x̂⁻, A_C x̂⁻]`` is one stacked product for every mission; the missions on the
+        shared covariance get ``A_C x̂⁻ + (M; Y) Σ⁻¹ ε`` (one shared gain), the others
+        :meth:`_own_step`. When every mission of the batch is on one side there is no gather
+        or scatter of rows. A mission's arithmetic depends only on its own history (which
+        side it is on), never on the other missions.
+        """
+        n, m, p = self.n, self.m, self.p
+        nb = self.B
+        z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
+        rows = np.concatenate([sensor, sensor], axis=1)
+        rows &= np.isfinite(z)
+        full = rows.all(axis=1)
+        if self._Gt is not None:
+            self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
+        H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
+        sh = self.shared
+        n_sh = 0
+        if self.can_share:
+            leaving = sh & ~full
+            if leaving.any():  # first loss: from now on the mission keeps its own covariance
+                self.P[leaving] = self.P_shared
+                sh &= full
+            n_sh = int(np.count_nonzero(sh))
+        hx = _rows(self.x, self._HACT)  # [H x̂⁻, A_C x̂⁻]
+        innov = z - hx[:, :m]
+        acx = hx[:, m:]
+        if n_sh:  # the shared covariance: one recursion and one gain for these missions
+            P = self.P_shared
+            PHt = P @ H.T
+            sigma = H @ PHt
+            sigma += R
+            ACP = AC @ P
+            MY = ACP @ H.T
+            MY += Sz
+            solT = self._solve(sigma, self._zero_m, MY.T, t)
+            gainT = solT[1:].T  # ((M; Y) Σ⁻¹)ᵀ
+            v_sh = self._advance_shared(P, ACP, MY, solT)
+        own_idx: np.ndarray | slice | None = None
+        if n_sh == nb:
+            pred = _rows(innov, gainT)
+            pred += acx
+            x0 = pred[:, :n]
+            p_hat = np.ascontiguousarray(pred[:, n:])
+            std = np.empty((nb, p))
+            std[:] = np.sqrt(v_sh)
+        elif n_sh == 0:
+            own_idx = slice(None)
+            pred, v, P0 = self._own_step(self.P, rows, innov, acx, t)
+            x0 = pred[:, :n]
+            p_hat = np.ascontiguousarray(pred[:, n:])
+            std = np.sqrt(v)
+        else:  # x̂⁰ in the same layout as above: a mission's numbers are its own
+            idx = np.flatnonzero(sh)
+            own_idx = np.flatnonzero(~sh)
+            pred = np.empty((nb, n + p))
+            var = np.empty((nb, p))
+            ps = _rows(innov[idx], gainT)
+            ps += acx[idx]
+            pred[idx] = ps
+            var[idx] = v_sh
+            po, v, P0 = self._own_step(self.P[own_idx], rows[own_idx], innov[own_idx],
+                                       acx[own_idx], t)
+            pred[own_idx] = po
+            var[own_idx] = v
+            x0 = pred[:, :n]
+            p_hat = np.ascontiguousarray(pred[:, n:])
+            std = np.sqrt(var)
+        # feedback u = −K_pred x̂⁰, saturated
+        u = _rows(x0, self._K.T)
+        np.negative(u, out=u)
+        if self._umax is not None:
+            np.clip(u, -self._umax, self._umax, out=u)
+        # time update (prior for the next step); the own covariances P⁰ are exactly
+        # symmetric, and so are the Garone terms below, so ½ (P + Pᵀ) would change nothing
+        Bm, sel = self._B, self._sel
+        if self.control == "applied":
+            self.x = x0 + _rows(u, Bm.T)
+        elif self.control == "all-or-none":
+            al = self.alpha
+            bu = _rows(u, Bm.T)
+            self.x = x0 + al * bu
+            c = al * (1.0 - al)
+            if sel is not None:
+                uo = bu[own_idx, sel:]
+                P0[:, sel:, sel:] += c * (uo[:, :, None] * uo[:, None, :])
+            else:
+                bo = bu[own_idx]
+                P0 += c * (bo[:, :, None] * bo[:, None, :])
+        else:
+            self.x = x0 + _rows(self.alpha * u, Bm.T)
+            uo = u[own_idx]
+            w = self.alpha_var * uo * uo
+            if sel is not None:
+                P0.reshape(P0.shape[0], n * n)[:, sel * (n + 1) :: n + 1] += w
+            else:
+                P0 += np.matmul(Bm[None, :, :] * w[:, None, :], self._BT)
+                P0 = 0.5 * (P0 + P0.transpose(0, 2, 1))
+        if isinstance(own_idx, slice):
+            self.P = P0
+        elif own_idx is not None:
+            self.P[own_idx] = P0
+        return u, p_hat, std
 
 
 def _diag_stack(d: np.ndarray) -> np.ndarray:
@@ -716,18 +852,23 @@ def _fly_batch(
                   + np.matmul(B_q, ua[:, :, None])[:, :, 0] + w_q[t])
     measure.finish()
 
+    # each output mission-major, one copy per array for the whole batch; a mission's result
+    # holds read-only views of them (its rows: the same numbers as its own copies)
+    per_mission = {}
+    for key, arr in (("p_tilde_hat", p_hat), ("p_tilde_std", p_std), ("q_tilde", q_tilde),
+                     ("vehicle_xy", vehicle_xy), ("z_phi", z_phi), ("z_q", z_q),
+                     ("sensor_delivered", sensor), ("command_delivered", command),
+                     ("u_commanded", u_cmd), ("u_applied", u_app)):
+        major = np.ascontiguousarray(np.swapaxes(arr, 0, 1))
+        major.setflags(write=False)
+        per_mission[key] = major
     results = []
     for b, sc in enumerate(scenarios):
         truth_b = sc.truth_p_tilde
-        out = dict(
-            p_tilde=truth_b, p_tilde_hat=p_hat[:, b].copy(), p_tilde_std=p_std[:, b].copy(),
-            q_tilde=q_tilde[:, b].copy(), vehicle_xy=vehicle_xy[:, b].copy(),
-            truth_xy=sc.p_bar + sc.g_n * truth_b[:, :, None], z_phi=z_phi[:, b].copy(),
-            z_q=z_q[:, b].copy(), sensor_delivered=sensor[:, b].copy(),
-            command_delivered=command[:, b].copy(), u_commanded=u_cmd[:, b].copy(),
-            u_applied=u_app[:, b].copy(),
-        )
-        for v in out.values():
+        out = {key: major[b] for key, major in per_mission.items()}
+        out["p_tilde"] = truth_b
+        out["truth_xy"] = sc.p_bar + sc.g_n * truth_b[:, :, None]
+        for v in (truth_b, out["truth_xy"]):
             if v.flags.writeable:
                 v.setflags(write=False)
         results.append(MissionResult(config=configs[b], dt_s=sc.dt_s, **out))
