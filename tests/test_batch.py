@@ -732,7 +732,10 @@ def test_a_failing_mission_of_a_chunk_fails_alone_with_its_own_log(campaign_ref,
     assert [o.status for o in outcomes] == ["complete", "failed", "complete"]
     assert "sensor fault at step 10" in outcomes[1].error
     _, one = single_threaded_blas(camp.record)(tasks[0], tmp_path / "one")  # as today
-    assert outcomes[0].normalised_rms == one.estimation_rms / camp.scenario_set().identification_rms
+    # the batched arithmetic: the one-at-a-time engine's number to round-off (its contract)
+    want = one.estimation_rms / camp.scenario_set().identification_rms
+    tol = _roundoff(camp.design(tasks[0].controller, tasks[0].r_phi_scaled))
+    np.testing.assert_allclose(outcomes[0].normalised_rms, want, rtol=tol, atol=0)
     log = open_log(out / bad.filename)
     assert log.status == "failed" and log.steps_recorded == 10 and "sensor fault" in log.error
     ref = campaign_ref["reference"]
