@@ -555,6 +555,10 @@ except ImportError:  # pragma: no cover - zstandard is a dependency
 PREFETCH_MIN_BYTES = 8 << 20
 #: and at most this much (the chunks are then held at once, not one after another)
 PREFETCH_MAX_BYTES = 512 << 20
+#: a file smaller than ``PREFETCH_MIN_BYTES / _PREFETCH_FILE_RATIO`` is not looked at for
+#: prefetching (its chunks would have to compress more than 8×: telemetry JSON compresses 1.3–5×);
+#: only the speed of such a file's read depends on this, never what is read
+_PREFETCH_FILE_RATIO = 8
 
 
 def _prefetch_zstd(buf: bytes, limits: ScanLimits) -> dict[int, bytes]:
@@ -566,10 +570,12 @@ def _prefetch_zstd(buf: bytes, limits: ScanLimits) -> dict[int, bytes]:
     size, a chunk above the caps); a chunk that fails to decompress is left out. The walk then
     uses a prefetched chunk only where it reaches that very record, after the same size, cap
     and CRC checks as any chunk, and decompresses everything else itself (naming any problem).
-    Small files (< :data:`PREFETCH_MIN_BYTES` declared) and one-core machines do not use it.
+    Small files (< :data:`PREFETCH_MIN_BYTES` declared) and one-core machines do not use it;
+    a file under ``PREFETCH_MIN_BYTES / 8`` bytes is not even walked for it (a 176-step log's
+    framing costs about 1.5 ms to walk, for nothing).
     """
     threads = min(4, os.cpu_count() or 1)
-    if threads < 2:
+    if threads < 2 or len(buf) * _PREFETCH_FILE_RATIO < PREFETCH_MIN_BYTES:
         return {}
     try:
         import zstandard
