@@ -88,6 +88,7 @@ _MSG_HEADER = 2 + 4 + 8 + 8
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
 _SCHEMA_CHANNEL = struct.Struct("<HH")
+_MSG_FAST_HEAD = struct.Struct("<BQHIQ")  # opcode, length, channel id, sequence, log time
 
 _MiB = 1 << 20
 _UNDEFINED: Any = object()
@@ -205,6 +206,10 @@ class _Corrupt(Exception):
     pass
 
 
+class _Unsure(Exception):
+    """The fast walk met something it does not handle: the general walk reads the file again."""
+
+
 def _kind(mode: int) -> str:
     if stat.S_ISDIR(mode):
         return "a directory"
@@ -300,8 +305,18 @@ def _blob(buf: Any, pos: int, end: int, width: struct.Struct) -> tuple[Any, int]
 class _Walker:
     """The state of one scan: definitions, metadata, kept messages."""
 
-    def __init__(self, p: Path, buf: bytes, topics: Collection[str] | None, limits: ScanLimits):
+    def __init__(self, p: Path, buf: bytes, topics: Collection[str] | None, limits: ScanLimits,
+                 *, fast: bool = False):
         self.p = p
+        #: chunks through :meth:`chunk_fast` (any doubt raises; the caller then walks again
+        #: with ``fast=False``, which names any problem)
+        self.fast = fast
+        #: fast walk: (record offset, body, end) of each chunk, read at the end (finish_fast)
+        self.deferred: list[tuple[int, int, int]] = []
+        #: fast walk: offsets of the top-level message index records, and how many came before
+        #: each chunk (those after chunk k and before chunk k + 1 follow chunk k)
+        self.index_at: list[int] = []
+        self.index_mark: list[int] = []
         self.buf = buf
         self.topics = None if topics is None else frozenset(topics)
         self.limits = limits
@@ -360,6 +375,8 @@ class _Walker:
         """Walk the top-level records of ``data[start:stop]``; returns where the walk ended (the
         end of the data-end record, or the footer). A record past ``stop`` is a cut."""
         unpack_rec = _REC.unpack_from
+        fast = self.fast
+        chunk = self.defer_chunk if fast else self.chunk
         off = start
         while off < stop:
             if off + 9 > stop:
@@ -370,12 +387,17 @@ class _Walker:
             if nxt > stop:
                 raise _Cut()
             if op == _OP_MESSAGE_INDEX:
-                pass
+                if fast:  # where the chunk's messages are said to start (checked, see finish_fast)
+                    self.index_at.append(off)
             elif op == _OP_CHUNK:
-                self.chunk(off, body, nxt)
+                chunk(off, body, nxt)
             elif op == _OP_MESSAGE:
+                if fast:  # a message outside chunks: the general walk reads the file
+                    raise _Unsure()
                 self.chunk_records(data, body - 9, nxt)
             elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                if fast and self.deferred:  # after a chunk: its order with the chunks' matters
+                    raise _Unsure()
                 self.definition(data, op, body, nxt)
             elif op == _OP_METADATA:
                 name, q = _string(data, body, nxt)
@@ -522,6 +544,221 @@ class _Walker:
         except _Corrupt as exc:
             raise LogError(f"{self._bad(start)}: {exc}") from None
 
+    def defer_chunk(self, start: int, body: int, end: int) -> None:
+        """The fast walk's :meth:`chunk`: note where the chunk is; :meth:`finish_fast` reads it."""
+        self.deferred.append((start, body, end))
+        self.index_mark.append(len(self.index_at))
+
+    def finish_fast(self) -> None:
+        """Read the chunks noted by the fast walk, in file order, as :meth:`chunk` would.
+
+        Only the plain case: every chunk zstd (its frame declaring the chunk's size), lz4 or
+        uncompressed, its records filling the chunk record, within the caps, all of them
+        declaring no more than :data:`_BATCH_MAX_BYTES`; anything else raises
+        :class:`_Unsure` (the caller then walks the file again with the general walk, which
+        names any problem). Each chunk is decompressed and its size and CRC checked exactly as
+        :meth:`chunk` does.
+
+        Records inside the chunks. The message index records after each chunk say where its
+        messages start; they are never trusted, only checked: a chunk whose claimed offsets,
+        sorted, start at 0, each at the end of the record before, the last ending at the
+        chunk's end, every one a message record (opcode 0x05, at least the 22 bytes of a
+        message header) holds exactly the records the general walk would find there, one after
+        the other, and nothing else. Such chunks are read with a few numpy calls for the whole
+        file; the chunks up to the last one that fails the check (or has no index) are walked
+        one record at a time first (:meth:`chunk_records_fast`), so every definition and
+        message is taken in file order. A message on a channel not defined by then raises.
+        """
+        chunks = self.deferred
+        if not chunks:
+            return
+        buf, limits = self.buf, self.limits
+        n = len(chunks)
+        spans = np.array(chunks, np.int64).reshape(n, 3)
+        body, end = spans[:, 1], spans[:, 2]
+        if np.any(body + 40 > end):  # the chunk header with an empty name
+            raise _Unsure()
+        top = _rows(buf)
+        usize = _u64(top, body + 16)
+        name_len = _u64(top, body + 28) & 0xFFFFFFFF
+        zstd = _u64(top, body + 28) == _ZSTD_NAME
+        lz4 = (_u64(top, body + 28) & 0xFFFFFFFFFFFFFF) == _LZ4_NAME
+        if not np.all(zstd | lz4 | (name_len == 0)) or np.any(usize > limits.max_chunk_bytes):
+            raise _Unsure()
+        q = body + 32 + name_len.astype(np.int64)
+        if np.any(q + 8 > end):
+            raise _Unsure()
+        rlen = _u64(top, q)
+        q += 8
+        if np.any(rlen != (end - q).astype(np.uint64)):
+            raise _Unsure()
+        sizes = usize.astype(np.int64)
+        total = self.decompressed + int(sizes.sum())
+        if total > min(limits.max_decompressed_bytes, _BATCH_MAX_BYTES):
+            raise _Unsure()
+        view = memoryview(buf)
+        records = [view[a:b] for a, b in zip(q.tolist(), end.tolist())]
+        sizes_l = sizes.tolist()
+        datas: list[Any]
+        if zstd.all():
+            try:
+                if list(map(zstd_frame_size, records)) != sizes_l:
+                    raise _Unsure()
+                z = self._zstd
+                if z is None:
+                    import zstandard
+
+                    z = self._zstd = zstandard.ZstdDecompressor()
+                datas = list(map(z.decompress, records))
+            except zstd_error:
+                raise _Unsure() from None
+        else:
+            datas = [self._one(r, u, k) for r, u, k in
+                     zip(records, sizes_l, (zstd + 2 * lz4).tolist())]
+        if list(map(len, datas)) != sizes_l:
+            raise _Unsure()
+        crc = _u64(top, body + 24) & 0xFFFFFFFF
+        got = np.fromiter(map(zlib.crc32, datas), np.int64, n)
+        if np.any((crc != 0) & (got != crc.astype(np.int64))):
+            raise _Unsure()
+        self.decompressed = total
+        cat = datas[0] if n == 1 else b"".join(datas)  # the chunks' records laid end to end
+        bases = np.zeros(n + 1, np.int64)
+        np.cumsum(sizes, out=bases[1:])
+        rows = _rows(cat)
+        first, g, nxt = self._checked_index(top, rows, bases)
+        for k in range(first):  # chunks the index does not vouch for: one record at a time
+            self.chunk_records_fast(datas[k], sizes_l[k])
+        if g.size == 0:
+            return
+        cids = _u64(rows, g + 9) & 0xFFFF
+        defined = np.zeros(1 << 16, bool)
+        defined[list(self.buckets)] = True
+        if not defined[cids].all():
+            raise _Unsure()  # a message before its channel: the general walk's business
+        count = self.count
+        self.count = count + int(g.size)
+        times = _u64(rows, g + 15)
+        mv = memoryview(cat)
+        buckets = self.buckets
+        for cid in np.flatnonzero(np.bincount(cids)).tolist():
+            b = buckets[cid]
+            if b is None:
+                continue
+            idx = np.flatnonzero(cids == cid)
+            b[0].extend(times[idx].tolist())
+            b[1].extend([mv[a:e] for a, e in zip((g[idx] + (9 + _MSG_HEADER)).tolist(),
+                                                  nxt[idx].tolist())])
+            b[2].extend((idx + count).tolist())
+
+    def _one(self, records: Any, usize: int, kind: int) -> Any:
+        """One chunk's records decompressed as :meth:`chunk` does (kind 1 zstd, 2 lz4, 0 none)."""
+        if kind == 0:
+            return records
+        if kind == 1:
+            z = self._zstd
+            if z is None:
+                import zstandard
+
+                z = self._zstd = zstandard.ZstdDecompressor()
+            try:
+                if zstd_frame_size(records) != usize:
+                    raise _Unsure()
+                return z.decompress(records)
+            except zstd_error:
+                raise _Unsure() from None
+        return self.decompress(0, b"lz4", records, usize)
+
+    def _checked_index(self, top: np.ndarray, rows: np.ndarray,
+                       bases: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        """``(first, starts, ends)``: chunks ``first:`` are vouched for by their message indexes
+        (see :meth:`finish_fast`); ``starts`` / ``ends`` are where their message records start
+        and end in the chunks' records laid end to end (chunk ``k`` at ``bases[k]``), in file
+        order. ``top`` / ``rows``: :func:`_rows` of the file and of the records."""
+        n = bases.size - 1
+        none = np.empty(0, np.int64)
+        at = np.asarray(self.index_at, np.int64)
+        filled = bases[1:] > bases[:-1]
+        if at.size == 0:
+            return (int(np.flatnonzero(filled)[-1]) + 1 if filled.any() else 0), none, none
+        # the chunk each index record follows (-1: one before the first chunk)
+        owner = np.searchsorted(np.asarray(self.index_mark, np.int64), np.arange(at.size),
+                                side="right") - 1
+        # the walk read each record whole, and the footer follows: 8 bytes at +11 are inside
+        length = _u64(top, at + 1)
+        arrlen = (_u64(top, at + 11) & 0xFFFFFFFF).astype(np.int64)
+        ok = (length >= 6) & (owner >= 0)
+        entries = np.where(ok & (arrlen.astype(np.uint64) <= length - 6), arrlen // 16, 0)
+        m = int(entries.sum())
+        bad = filled.copy()  # until a message is found at the chunk's start
+        if m:
+            before = np.cumsum(entries) - entries
+            pos = np.repeat(at + 23 - 16 * before, entries) + 16 * np.arange(m)
+            offset = _u64(top, pos)
+            c = np.repeat(owner, entries)
+            inside = offset < (bases[c + 1] - bases[c]).astype(np.uint64)
+            bad[c[~inside]] = True
+            c = c[inside]
+            g = bases[c] + offset[inside].astype(np.int64)
+            order = np.argsort(g, kind="stable")
+            g, c = g[order], c[order]
+            end = bases[c + 1]
+            room = end - g
+            head = _u64(rows, np.minimum(g, rows.shape[0] - 1))  # opcode and 7 length bytes
+            length = _u64(rows, np.minimum(g + 1, rows.shape[0] - 1))
+            good = ((room >= 9 + _MSG_HEADER) & ((head & 0xFF) == _OP_MESSAGE)
+                    & (length >= _MSG_HEADER) & (length <= (room - 9).astype(np.uint64)))
+            nxt = g + 9 + np.where(good, length, 0).astype(np.int64)
+            last = np.ones(g.size, bool)
+            last[:-1] = c[1:] != c[:-1]
+            target = np.where(last, end, np.append(g[1:], 0))
+            first_of = np.ones(g.size, bool)
+            first_of[1:] = last[:-1]
+            good &= (nxt == target) & (~first_of | (g == bases[c]))
+            bad[c[first_of & good]] = False
+            bad[c[~good]] = True
+        failed = np.flatnonzero(bad)
+        first = int(failed[-1]) + 1 if failed.size else 0
+        if first == n or not m:
+            return first, none, none
+        keep = c >= first
+        return first, g[keep], nxt[keep]
+
+    def chunk_records_fast(self, data: Any, stop: int) -> None:
+        """:meth:`chunk_records` of a whole decompressed chunk holding only messages on defined
+        channels and schema/channel definitions (what every writer puts in a chunk); anything
+        else (a message before its channel, a padding or private record, a record that does not
+        fit) raises :class:`_Unsure`. One ``unpack`` per message reads its opcode, length,
+        channel and log time at once."""
+        unpack = _MSG_FAST_HEAD.unpack_from
+        get = self.buckets.get
+        view = memoryview(data)
+        count = self.count
+        last = stop - 23  # every message and definition record is at least 23 bytes
+        off = 0
+        while off < stop:
+            if off > last:
+                raise _Unsure()
+            op, length, cid, _seq, log_time = unpack(data, off)
+            nxt = off + 9 + length
+            if nxt > stop:
+                raise _Unsure()
+            if op == _OP_MESSAGE and length >= _MSG_HEADER:
+                b = get(cid, _UNDEFINED)
+                if b is not None:
+                    if b is _UNDEFINED:
+                        raise _Unsure()
+                    b[0].append(log_time)
+                    b[1].append(view[off + 31 : nxt])
+                    b[2].append(count)
+                count += 1
+            elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                self.definition(data, op, off + 9, nxt)
+            else:
+                raise _Unsure()
+            off = nxt
+        self.count = count
+
     def _bad(self, start: int) -> str:
         return f"{self.p}: corrupt MCAP: the chunk at byte {start}"
 
@@ -559,6 +796,32 @@ PREFETCH_MAX_BYTES = 512 << 20
 #: prefetching (its chunks would have to compress more than 8×: telemetry JSON compresses 1.3–5×);
 #: only the speed of such a file's read depends on this, never what is read
 _PREFETCH_FILE_RATIO = 8
+
+
+def _rows(buf: Any) -> np.ndarray:
+    """The bytes ``buf`` as the little-endian uint64 starting at each of its offsets ``0 ..
+    len - 8`` (overlapping, unaligned; no copy)."""
+    if len(buf) < 8:
+        buf = bytes(8)
+    return np.ndarray(shape=(len(buf) - 7,), dtype="<u8", buffer=buf, strides=(1,))
+
+
+def _u64(rows: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The little-endian uint64 at each of ``pos`` (each ``< len(rows)``) of :func:`_rows`."""
+    return rows[pos]
+
+
+_ZSTD_NAME = np.uint64(int.from_bytes(b"\x04\x00\x00\x00zstd", "little"))
+_LZ4_NAME = np.uint64(int.from_bytes(b"\x03\x00\x00\x00lz4", "little"))
+
+
+#: the fast walk reads files whose chunks declare at most this much in all (their records are
+#: then held at once); larger files go through the general walk, one chunk after another
+_BATCH_MAX_BYTES = 256 << 20
+
+#: walk whole files (ending in a footer) with :meth:`_Walker.chunk_fast` first; False: the
+#: general walk only (the tests compare the two, the benchmark times both)
+_FAST_WALK = True
 
 
 def _prefetch_zstd(buf: bytes, limits: ScanLimits) -> dict[int, bytes]:
@@ -667,22 +930,36 @@ def scan_mcap(
         what = "an empty file" if not buf else "its first bytes are not the MCAP magic"
         raise LogError(f"{p}: not an MCAP file ({what})")
     whole = _ends_with_footer(buf)
-    w = _Walker(p, buf, topics, limits)
-    w.prefetched = _prefetch_zstd(buf, limits)
-    truncated = False
-    try:
-        w.records(buf, len(MAGIC), len(buf))
-    except _Cut:
-        if whole:
-            raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None
-        truncated = True
-    except _Corrupt as exc:
-        raise LogError(f"{p}: corrupt MCAP: {exc}") from None
+    prefetched = _prefetch_zstd(buf, limits)
+    w = None
+    if _FAST_WALK and whole and not prefetched:
+        w = _Walker(p, buf, topics, limits, fast=True)
+        w.prefetched = dict(prefetched)
+        try:
+            w.records(buf, len(MAGIC), len(buf))
+            w.finish_fast()
+        except (_Unsure, _Cut, _Corrupt, LogError):
+            w = None  # read again by the general walk below, which names any problem
+    if w is not None:
+        truncated = False
+        _check_summary_crc(p, buf)
     else:
-        if not whole:
-            truncated = True  # the data end read, the summary or footer cut
+        w = _Walker(p, buf, topics, limits)
+        w.prefetched = prefetched
+        truncated = False
+        try:
+            w.records(buf, len(MAGIC), len(buf))
+        except _Cut:
+            if whole:
+                raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None
+            truncated = True
+        except _Corrupt as exc:
+            raise LogError(f"{p}: corrupt MCAP: {exc}") from None
         else:
-            _check_summary_crc(p, buf)
+            if not whole:
+                truncated = True  # the data end read, the summary or footer cut
+            else:
+                _check_summary_crc(p, buf)
     messages: dict[int, tuple[np.ndarray, list[memoryview]]] = {}
     order: dict[int, np.ndarray] = {}
     for cid, b in w.buckets.items():
