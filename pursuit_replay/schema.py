@@ -710,13 +710,21 @@ def check_channel(
 
 def decode_messages(topic: str, payloads: Sequence[Any], *, source: str = "") -> list[dict]:
     """JSON-decode the payloads of one topic; each must be a JSON object."""
+    return _decode_messages(topic, payloads, source)[0]
+
+
+def _decode_messages(topic: str, payloads: Sequence[Any], source: str) -> tuple[list[dict], bytes | None]:
+    """:func:`decode_messages` and the bytes it decoded in one piece (``[`` payloads joined by
+    ``,`` ``]``), or None when it decoded the messages one by one."""
     import orjson
 
+    joined = None
     try:
         if payloads and sum(len(p) for p in payloads[:4]) > 4 * 65536:
             msgs = [orjson.loads(p) for p in payloads]  # big messages (/field): no joined copy
         else:
-            msgs = orjson.loads(b"[" + b",".join(payloads) + b"]")
+            joined = b"[" + b",".join(payloads) + b"]"
+            msgs = orjson.loads(joined)
     except orjson.JSONDecodeError:
         for i, p in enumerate(payloads):
             try:
@@ -727,7 +735,7 @@ def decode_messages(topic: str, payloads: Sequence[Any], *, source: str = "") ->
     if set(map(type, msgs)) - {dict}:
         i = next(i for i, m in enumerate(msgs) if type(m) is not dict)
         raise _fail(source, f"topic {topic}: message {i} is {_describe(msgs[i])}, not a JSON object")
-    return msgs
+    return msgs, joined
 
 
 def _column(topic: str, msgs: list[dict], name: str, steps: Sequence[Any], source: str) -> list:
@@ -794,7 +802,11 @@ def topic_arrays(
     import numpy as np
 
     spec = TOPICS[topic]
-    msgs = decode_messages(topic, payloads, source=source)
+    msgs, joined = _decode_messages(topic, payloads, source)
+    if _FAST_SITES and joined is not None and topic in _PLAIN_NUMBER_TOPICS:
+        fast = _number_arrays_fast(spec, log_times, msgs, len(payloads), joined, n_sites)
+        if fast is not None:
+            return fast
     m = len(msgs)
     out: dict[str, Any] = {"log_time_ns": np.asarray(log_times, dtype=np.int64)}
     idx = list(range(m))
@@ -855,4 +867,81 @@ def topic_arrays(
                     f"one value per site (n_sites = {n_sites})")
         _check_elements(topic, f.name, values, allowed, what, steps, source, 1)
         out[f.name] = _as_array(topic, f.name, values, dtype, source)
+    return out
+
+
+#: try :func:`_number_arrays_fast` first (False: the general checks only; the tests compare them)
+_FAST_SITES = True
+
+#: what :func:`_number_arrays_fast` deletes from a topic's bytes: number characters, separators
+#: and JSON whitespace. What is left of a plain message is its braces, its keys' quotes and the
+#: rest of their letters, and one ``[]`` per field
+_NUMBER_BYTES = b"0123456789.eE+-,: \t\n\r"
+
+
+def _plain_shape(spec: TopicSpec) -> bytes:
+    text = '{"step":0' + "".join(f',"{f.name}":[]' for f in spec.fields) + "}"
+    return text.encode().translate(None, _NUMBER_BYTES)
+
+
+#: Topics whose fields are all per-site numbers, and what is left of one plain message of each
+#: once :data:`_NUMBER_BYTES` are deleted (what :func:`_number_arrays_fast` reads)
+_PLAIN_NUMBER_TOPICS: dict[str, bytes] = {
+    t.topic: _plain_shape(t) for t in _TOPIC_LIST
+    if all(f.kind == "number" and f.shape == "site" for f in t.fields)
+}
+
+
+def _number_arrays_fast(spec: TopicSpec, log_times: Any, msgs: list[dict], count: int,
+                        joined: bytes, n_sites: int) -> dict[str, Any] | None:
+    """What :func:`topic_arrays` returns for a topic of per-site numbers, or None when unsure.
+
+    The general checks look at the Python type of every value after decoding. This proves the
+    same on the decoded bytes ``joined`` (``[`` the payloads joined by ``,`` ``]``), in one
+    pass, then checks what that pass cannot see, and returns exactly what the general checks
+    return, or None whenever a message is not of the plain shape it can prove (the caller then
+    runs the general checks, which name the problem or accept it):
+
+    * ``joined`` with every number character, separator and space deleted
+      (:data:`_NUMBER_BYTES`) is ``[`` and, per message, ``{`` the key ``step`` then each field's
+      key followed by ``[]``, in the topic's order, ``}``, then ``]``. The bytes decoded (as
+      JSON, by the caller), so each message is an object holding exactly those keys, once
+      each; ``step`` is a number and each field an array of numbers: any string, ``true``,
+      ``false``, ``null``, escape, nested array or object, or other key leaves other bytes;
+    * as many messages as payloads; ``step`` an int ≥ 0, strictly increasing; each field
+      ``n_sites`` values, which become a float64 ``(T, n_sites)`` array with no infinity.
+
+    A log with nulls (NaN) takes the general checks.
+    """
+    import numpy as np
+    from itertools import chain
+
+    m = len(msgs)
+    if m == 0 or m != count:
+        return None
+    if joined.translate(None, _NUMBER_BYTES) != b"[" + _PLAIN_NUMBER_TOPICS[spec.topic] * m + b"]":
+        return None
+    names = spec.field_names
+    try:
+        steps = [d["step"] for d in msgs]
+        columns = [[d[name] for d in msgs] for name in names]
+    except KeyError:  # pragma: no cover - the bytes hold every key
+        return None
+    if set(map(type, steps)) != {int}:
+        return None
+    st = np.array(steps, dtype=np.int64)
+    if st.min() < 0 or (m > 1 and np.any(np.diff(st) <= 0)):
+        return None
+    out: dict[str, Any] = {"log_time_ns": np.asarray(log_times, dtype=np.int64), "step": st}
+    for name, values in zip(names, columns):
+        if set(map(len, values)) != {n_sites}:
+            return None
+        try:
+            a = np.fromiter(chain.from_iterable(values), np.float64, m * n_sites)
+        except (ValueError, TypeError, OverflowError):
+            return None
+        a = a.reshape(m, n_sites)
+        if np.isinf(a).any():
+            return None
+        out[name] = a
     return out
