@@ -13,6 +13,13 @@ Figures (messages per second, every message of every log counted, all topics):
 ``mcap_stream_msgs_per_s``
     mcap's public ``StreamReader`` walking the same files (no JSON): the figure quoted in
     :mod:`pursuit_replay.scan` for why the scan core parses records itself.
+``analysis_ms_per_log`` and ``analysis_general_ms_per_log``
+    :func:`pursuit_replay.analysis.mission_rms` of one log (what the §6.2 study's analysis does
+    per mission), with the reader's fast paths (the fast walk, the per-site number checks on
+    the bytes, no prefetch framing walk of a small file) and through its general paths only
+    (the reader before them), interleaved in the same run; baselines: the bare mcap read +
+    ``json.loads`` of the same log (``bare_mcap_ms_per_log``) and reading its bytes
+    (``read_bytes_ms_per_log``). Goal: the fast paths at least 2× the general ones.
 
 The logs are 176-step, 8-vehicle synthetic missions (:mod:`recorders.synthetic`) written by the
 project's recorder (one chunk per step, nine topics, a ``/field`` snapshot every 5 steps), i.e.
@@ -29,14 +36,15 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
 if __package__ in (None, ""):  # run as a script from anywhere: the checkout first on the path
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-__all__ = ["run", "bare_mcap_read", "bench_analysis", "make_logs"]
+__all__ = ["run", "bare_mcap_read", "bench_analysis", "bench_per_log", "reader_paths", "make_logs"]
 
 N_STEPS = 176
 N_SITES = 8
@@ -115,6 +123,54 @@ def bench_analysis(
     }
 
 
+@contextmanager
+def reader_paths(*, fast: bool) -> Iterator[None]:
+    """The reader's fast paths on (as shipped) or off: the general walk and checks only, and
+    the prefetch framing walk of every file, as the reader was before them."""
+    from pursuit_replay import scan, schema
+
+    saved = scan._FAST_WALK, schema._FAST_SITES, scan._PREFETCH_FILE_RATIO
+    scan._FAST_WALK = schema._FAST_SITES = fast
+    if not fast:
+        scan._PREFETCH_FILE_RATIO = 1 << 60  # never too small to be walked for prefetching
+    try:
+        yield
+    finally:
+        scan._FAST_WALK, schema._FAST_SITES, scan._PREFETCH_FILE_RATIO = saved
+
+
+def bench_per_log(files: Iterable[str | os.PathLike[str]], *, repeat: int = 5) -> dict[str, float]:
+    """Milliseconds per log of :func:`~pursuit_replay.analysis.mission_rms` with the fast paths
+    and without (:func:`reader_paths`), of the bare mcap read + ``json.loads`` and of reading
+    the bytes: each the best of ``repeat`` passes over ``files``, the four interleaved pass by
+    pass (so a load that comes and goes weighs on all of them alike)."""
+    from pursuit_replay.analysis import mission_rms
+
+    files = [str(p) for p in files]
+
+    def analysis(fast: bool) -> Callable[[], None]:
+        def go() -> None:
+            with reader_paths(fast=fast):
+                for p in files:
+                    mission_rms(p)
+        return go
+
+    def read_bytes() -> None:
+        for p in files:
+            Path(p).read_bytes()
+
+    cases = {"analysis_ms_per_log": analysis(True), "analysis_general_ms_per_log": analysis(False),
+             "bare_mcap_ms_per_log": lambda: bare_mcap_read(files),
+             "read_bytes_ms_per_log": read_bytes}
+    best = dict.fromkeys(cases, float("inf"))
+    for _ in range(max(1, repeat)):
+        for key, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            best[key] = min(best[key], (time.perf_counter() - t0) * 1e3 / len(files))
+    return best
+
+
 def make_logs(directory: Path, n_logs: int) -> list[Path]:
     """``n_logs`` synthetic 176-step missions recorded into ``directory`` (seeds 0..n−1)."""
     from recorders.synthetic import record_synthetic_mission
@@ -151,6 +207,7 @@ def run(*, quick: bool = False) -> dict[str, Any]:
         n = an["n_messages"]
         t_replay, n_replay = _best(lambda: _replay(files), repeat)
         t_stream, n_stream = _best(lambda: mcap_stream_read(files), repeat)
+        per_log = bench_per_log(files[: 8 if quick else 20], repeat=3 if quick else 7)
     if n_replay != n or n_stream != n:
         raise RuntimeError(f"message counts differ: bare {n}, replay {n_replay}, stream {n_stream}")
     bare = an["bare_mcap_msgs_per_s"]
@@ -168,7 +225,20 @@ def run(*, quick: bool = False) -> dict[str, Any]:
         "replay_ratio": replay / bare,
         "replay_goal_ratio": 1.0,
         "mcap_stream_msgs_per_s": n / t_stream,
+        **per_log,
+        "analysis_speedup": per_log["analysis_general_ms_per_log"] / per_log["analysis_ms_per_log"],
+        "analysis_goal_speedup": 2.0,
+        "load_average": list(os.getloadavg()),
         "figures": [
+            figure("analysis_ms_per_log", "mission_rms of one 176-step log, fast paths",
+                   per_log["analysis_ms_per_log"], "ms", "the reader's general paths only",
+                   per_log["analysis_general_ms_per_log"], higher_is_better=False,
+                   target="≤ ½ the general paths",
+                   note=f"bare mcap read + json.loads {per_log['bare_mcap_ms_per_log']:.2f} ms, "
+                        f"reading the bytes {per_log['read_bytes_ms_per_log']:.2f} ms per log"),
+            figure("analysis_general_ms_per_log", "mission_rms of one log, general paths only",
+                   per_log["analysis_general_ms_per_log"], "ms", "bare mcap read + json.loads",
+                   per_log["bare_mcap_ms_per_log"], higher_is_better=False),
             figure("analyze_msgs_per_s", "analysis (Fig. 10 table), one process", an["analyze_msgs_per_s"],
                    "msgs/s", "mcap read + json.loads", bare, target="≥ 4× bare"),
             figure("replay_msgs_per_s", "replay into xarray (open_log, every topic)", replay, "msgs/s",

@@ -223,6 +223,11 @@ def _aligned(log: LogArrays) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarr
     st, se = tr["step"], es["step"]
     if st.size == 0:
         raise LogError(f"{log.path}: topic {TRUTH} has no messages")
+    if st.size == se.size and np.array_equal(st, se) and (st.size < 2 or np.all(st[1:] > st[:-1])):
+        # the same steps, strictly increasing (as the contract reader returns them): the sorts
+        # below would change nothing
+        est = {k: v for k, v in es.items() if k not in ("step", "log_time_ns")}
+        return st, np.asarray(tr["p_tilde"], float), est
     if np.unique(st).size != st.size or np.unique(se).size != se.size:
         raise LogError(f"{log.path}: a step appears twice in {TRUTH} or {ESTIMATE}; one message per step")
     if not np.array_equal(np.sort(st), np.sort(se)):

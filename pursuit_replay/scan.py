@@ -315,8 +315,12 @@ class _Walker:
         self.deferred: list[tuple[int, int, int]] = []
         #: fast walk: offsets of the top-level message index records, and how many came before
         #: each chunk (those after chunk k and before chunk k + 1 follow chunk k)
-        self.index_at: list[int] = []
-        self.index_mark: list[int] = []
+        self.index_at: Any = []
+        self.index_mark: Any = []
+        #: the deferred chunks as an (n, 3) array and the message index records before
+        #: ``index_at``, when :meth:`walk_fast` laid them out at once
+        self.spans: np.ndarray | None = None
+        self.index_np = np.empty(0, np.int64)
         self.buf = buf
         self.topics = None if topics is None else frozenset(topics)
         self.limits = limits
@@ -544,8 +548,87 @@ class _Walker:
         except _Corrupt as exc:
             raise LogError(f"{self._bad(start)}: {exc}") from None
 
+    def walk_fast(self) -> None:
+        """The fast walk's :meth:`records` of the whole file.
+
+        The summary's chunk index records say where every chunk and message index record of
+        the data section starts. Never trusted, only checked: when those offsets, sorted, are
+        records one after the other (each starting where the one before ends, every one a
+        chunk or a message index record, opcode 0x06 or 0x07), the records before the first
+        are walked up to exactly its start and the records after the last from exactly its end,
+        the general walk would meet exactly these records between them, and only note them
+        (:meth:`defer_chunk`; a message index record is passed over): so they are noted at
+        once, with a few numpy calls. Otherwise (no summary, a summary that says otherwise,
+        anything between the chunks) the whole file is walked record by record.
+        """
+        buf = self.buf
+        plan = self._summary_plan()
+        if plan is None:
+            self.records(buf, len(MAGIC), len(buf))
+            return
+        first, after, chunks, index = plan
+        if self.records(buf, len(MAGIC), first) != first or self.deferred or len(self.index_at):
+            raise _Unsure()  # a data end before the first chunk, or chunks the summary missed
+        self.spans = np.stack([chunks, chunks + 9, self._plan_ends], axis=1)
+        self.deferred = [(0, 0, 0)] * chunks.size  # counted and tested for truth only
+        self.index_np = index  # records after ``after`` may add to index_at
+        self.index_mark = np.searchsorted(index, chunks)
+        self.records(buf, after, len(buf))
+
+    def _summary_plan(self) -> tuple[int, int, np.ndarray, np.ndarray] | None:
+        """``(first, after, chunk starts, message index starts)`` of the checked run of chunks
+        and message indexes from ``first`` to ``after`` (see :meth:`walk_fast`), or None."""
+        buf = self.buf
+        footer_at = len(buf) - len(MAGIC) - _FOOTER_LENGTH
+        summary_start = _U64.unpack_from(buf, footer_at + 9)[0]
+        if not len(MAGIC) < summary_start < footer_at:
+            return None
+        at, off, unpack = [], summary_start, _REC.unpack_from
+        while off < footer_at:
+            op, length = unpack(buf, off)
+            nxt = off + 9 + length
+            if nxt > footer_at:
+                return None
+            if op == 0x08:  # a chunk index
+                at.append(off)
+            off = nxt
+        if len(at) < 2:
+            return None
+        top = _rows(buf)
+        p = np.asarray(at, np.int64)
+        length = top[p + 1]
+        if np.any(length < 44):
+            return None
+        starts = top[p + 25]
+        map_len = (top[p + 41] & 0xFFFFFFFF).astype(np.int64)
+        if np.any(map_len.astype(np.uint64) + 44 > length) or np.any(map_len % 10):
+            return None
+        entries = map_len // 10
+        m = int(entries.sum())
+        before = np.cumsum(entries) - entries
+        pos = np.repeat(p + 47 - 10 * before, entries) + 10 * np.arange(m)  # each entry's offset
+        index = top[pos]
+        limit = np.uint64(summary_start)
+        if np.any(starts >= limit) or np.any(index >= limit):
+            return None
+        cand = np.sort(np.concatenate([starts, index]).astype(np.int64))  # a repeat: no chain
+        head = top[cand]
+        op = head & 0xFF
+        rec_len = top[cand + 1]
+        if np.any((op != _OP_CHUNK) & (op != _OP_MESSAGE_INDEX)) or np.any(
+                rec_len > (summary_start - 9 - cand).astype(np.uint64)):
+            return None
+        nxt = cand + 9 + rec_len.astype(np.int64)
+        if np.any(nxt[:-1] != cand[1:]):
+            return None
+        chunk = op == _OP_CHUNK
+        self._plan_ends = nxt[chunk]
+        return int(cand[0]), int(nxt[-1]), cand[chunk], cand[~chunk]
+
     def defer_chunk(self, start: int, body: int, end: int) -> None:
         """The fast walk's :meth:`chunk`: note where the chunk is; :meth:`finish_fast` reads it."""
+        if self.spans is not None:  # a chunk after those the summary listed
+            raise _Unsure()
         self.deferred.append((start, body, end))
         self.index_mark.append(len(self.index_at))
 
@@ -574,7 +657,7 @@ class _Walker:
             return
         buf, limits = self.buf, self.limits
         n = len(chunks)
-        spans = np.array(chunks, np.int64).reshape(n, 3)
+        spans = self.spans if self.spans is not None else np.array(chunks, np.int64).reshape(n, 3)
         body, end = spans[:, 1], spans[:, 2]
         if np.any(body + 40 > end):  # the chunk header with an empty name
             raise _Unsure()
@@ -677,7 +760,9 @@ class _Walker:
         order. ``top`` / ``rows``: :func:`_rows` of the file and of the records."""
         n = bases.size - 1
         none = np.empty(0, np.int64)
-        at = np.asarray(self.index_at, np.int64)
+        at = self.index_np
+        if self.index_at:
+            at = np.concatenate([at, np.asarray(self.index_at, np.int64)])
         filled = bases[1:] > bases[:-1]
         if at.size == 0:
             return (int(np.flatnonzero(filled)[-1]) + 1 if filled.any() else 0), none, none
@@ -936,7 +1021,7 @@ def scan_mcap(
         w = _Walker(p, buf, topics, limits, fast=True)
         w.prefetched = dict(prefetched)
         try:
-            w.records(buf, len(MAGIC), len(buf))
+            w.walk_fast()
             w.finish_fast()
         except (_Unsure, _Cut, _Corrupt, LogError):
             w = None  # read again by the general walk below, which names any problem

@@ -680,6 +680,8 @@ def check_schema_record(topic: str, name: str, encoding: str, data: bytes, *, so
     if not sep or base != want:
         raise _fail(source, f"topic {topic} uses schema {name!r}; expected {want}@<version>")
     check_version(version, f"schema {base}", source=source)
+    if bytes(data) in _GOOD_SCHEMA_DATA:  # these very bytes passed the checks below before
+        return
     try:
         doc = orjson.loads(data)
     except orjson.JSONDecodeError as exc:
@@ -687,6 +689,13 @@ def check_schema_record(topic: str, name: str, encoding: str, data: bytes, *, so
     if not isinstance(doc, dict) or "x-schema-version" not in doc:
         raise _fail(source, f"JSON Schema {name!r} has no x-schema-version")
     check_version(doc["x-schema-version"], f"JSON Schema {base}", source=source)
+    if len(_GOOD_SCHEMA_DATA) < 256:
+        _GOOD_SCHEMA_DATA.add(bytes(data))
+
+
+#: JSON Schema bytes that decoded to an object with a supported ``x-schema-version`` (every log
+#: of one producer carries the same few; the outcome depends on the bytes alone)
+_GOOD_SCHEMA_DATA: set[bytes] = set()
 
 
 def check_channel(
