@@ -36,6 +36,20 @@ every value checked, is 7.0×. mcap's public ``Writer`` and readers remain the r
 tests hold this parser against (``tests/test_scan.py``, ``tests/test_foreign_writers.py``);
 ``benchmarks/bench_read.py`` prints the figures.
 
+Fast paths, each proven against the general one (``tests/test_scan_fast.py``: the same result
+or the same error on the recorder's logs, mcap ``Writer`` logs of every profile, thousands of
+built layouts and byte edits). A whole file (ending in its footer) is first read by the *fast
+walk*: the summary's chunk indexes say where the chunks and message index records are and each
+chunk's message index says where its messages start; neither is trusted, both are checked as
+chains of records with a few numpy calls over the whole file (every record where the one before
+ends, of the kind expected, the last ending where the chunk or the run ends), and the chunks
+are decompressed and CRC-checked in one pass. Whatever the fast walk does not handle or doubts
+(no summary, definitions or padding between records it vouches for, a message before its
+channel, a cut, any failed check) reads the file again through the general walk, which names
+the problem. The per-site number topics are checked on their bytes in one pass
+(:mod:`pursuit_replay.schema`) and ``/field`` by :func:`field_arrays_fast`, each falling back
+to the general checks when unsure.
+
 Nothing in a log is executed: messages and metadata are JSON, attachments are bytes.
 """
 

@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from _reencode import Profile, read_content, write_python
 from test_foreign_writers import PYTHON_PROFILES
-from test_hostile_logs import chunk, mcap_file, metadata_record, record, string
+from test_hostile_logs import MAGIC, chunk, mcap_file, metadata_record, record, string
 from test_scan import channel_rec, message_index, message_rec, schema_rec
 
 import pursuit_replay.scan as scan_mod
@@ -215,6 +215,8 @@ def _random_log(rng: np.random.Generator) -> bytes:
         top += [message_index(cid, entries) for cid, entries in items]
         if rng.random() < 0.05:
             top.append(message_rec(1, t, b'{"top":1}'))
+        if rng.random() < 0.1:
+            top.append(metadata_record(f"m{k}", {"k": str(k)}))
         if defs and rng.random() < 0.1:
             top.append(defs.pop(0))
     top += defs
@@ -332,18 +334,95 @@ def test_caps_refuse_the_same(limits, synthetic, tmp_path):
     _same_scans(path, [None], limits)
 
 
+def _with_summary(data: bytes, rng: np.random.Generator) -> bytes:
+    """The file ``data`` (of :func:`mcap_file`) with a summary of chunk index records, true or
+    (sometimes) lying: a chunk's start moved, a chunk or an index offset left out, one added."""
+    records, off = [], len(MAGIC)
+    while True:
+        op, length = struct.unpack_from("<BQ", data, off)
+        if op == 0x0F:
+            break
+        records.append((op, off, 9 + length))
+        off += 9 + length
+    data_end = off + 9 + struct.unpack_from("<Q", data, off + 1)[0]
+    chunks: list[list] = []
+    for op, at, size in records:
+        if op == 0x06:
+            chunks.append([at, size, {}, 0])
+        elif op == 0x07 and chunks:
+            chunks[-1][2][struct.unpack_from("<H", data, at + 9)[0]] = at
+            chunks[-1][3] += size
+    others = [at for op, at, _size in records if op not in (0x06, 0x07)]
+    if chunks and others and rng.random() < 0.15:  # another record listed as a message index
+        chunks[int(rng.integers(len(chunks)))][2][998] = others[int(rng.integers(len(others)))]
+    if chunks and rng.random() < 0.3:
+        c = chunks[int(rng.integers(len(chunks)))]
+        what = rng.random()
+        if what < 0.3:
+            c[0] += int(rng.integers(-12, 13))
+        elif what < 0.5:
+            chunks.remove(c)
+        elif what < 0.7 and c[2]:
+            c[2].pop(next(iter(c[2])))
+        elif what < 0.85:
+            c[2][999] = int(rng.integers(0, data_end))
+        else:
+            chunks.append(list(c))
+    summary = b""
+    for start, size, offsets, index_len in chunks:
+        pairs = b"".join(struct.pack("<HQ", k, v) for k, v in offsets.items())
+        summary += record(0x08, struct.pack("<QQQQI", 0, 0, start, size, len(pairs)) + pairs
+                          + struct.pack("<Q", index_len) + string("zstd") + struct.pack("<QQ", 0, 0))
+    footer = record(0x02, struct.pack("<QQI", data_end, 0, 0))
+    return data[:data_end] + summary + footer + MAGIC
+
+
 def test_built_logs_read_and_fail_the_same(tmp_path, monkeypatch):
-    """3,000 random layouts (fixed seed), each read for every topic, some and none by both walks:
-    the same result or the same error every time, and both kinds seen plenty."""
+    """3,000 random layouts (fixed seed), with a summary (true or lying) or without, each read
+    for every topic, some and none by both walks: the same result or the same error every time,
+    and both kinds seen plenty."""
     count = _Count(monkeypatch)
     rng = np.random.default_rng(20261218)
     path = tmp_path / "built.mcap"
     kinds = {"read": 0, "LogError": 0}
-    for _ in range(3000):
-        path.write_bytes(_random_log(rng))
+    planned = 0
+    plan = scan_mod._Walker._summary_plan
+
+    def _summary_plan(w):
+        nonlocal planned
+        out = plan(w)
+        planned += out is not None
+        return out
+
+    monkeypatch.setattr(scan_mod._Walker, "_summary_plan", _summary_plan)
+    for k in range(3000):
+        data = _random_log(rng)
+        path.write_bytes(_with_summary(data, rng) if k % 2 else data)
         kinds[_same_scans(path, [None, ("/t1",), ()])] += 1
     assert kinds["read"] > 1000 and kinds["LogError"] > 200, kinds
-    assert count.indexed > 1000 and count.answered > 1500, vars(count)
+    assert count.indexed > 1000 and count.answered > 1500 and planned > 1000, (vars(count), planned)
+
+
+def test_summary_edits_read_the_same(synthetic, tmp_path):
+    """Every kind of byte change in the summary's chunk index records (its CRC switched off, so
+    the reader meets the lie): the summary is only a hint."""
+    data = bytearray(synthetic.read_bytes())
+    footer_at = len(data) - 8 - 29
+    off = struct.unpack_from("<Q", data, footer_at + 9)[0]
+    spots = []
+    while off < footer_at:
+        op, length = struct.unpack_from("<BQ", data, off)
+        if op == 0x08:
+            spots += range(off + 9 + 16, off + 9 + 60)  # chunk start, length, the offsets map
+        off += 9 + length
+    struct.pack_into("<I", data, len(data) - 8 - 4, 0)
+    rng = np.random.default_rng(11)
+    path = tmp_path / "summary.mcap"
+    for i in rng.choice(spots, size=500, replace=False):
+        b = bytearray(data)
+        b[i] = (b[i] + int(rng.integers(1, 256))) % 256
+        path.write_bytes(bytes(b))
+        _same_scans(path, [None, ("/frontal_points/truth",)])
 
 
 @pytest.mark.parametrize("crcs", [False, True])
