@@ -916,7 +916,7 @@ _LZ4_NAME = np.uint64(int.from_bytes(b"\x03\x00\x00\x00lz4", "little"))
 
 #: the fast walk reads files whose chunks declare at most this much in all (their records are
 #: then held at once); larger files go through the general walk, one chunk after another
-_BATCH_MAX_BYTES = 256 << 20
+_BATCH_MAX_BYTES = 64 << 20
 
 #: walk whole files (ending in a footer) with :meth:`_Walker.chunk_fast` first; False: the
 #: general walk only (the tests compare the two, the benchmark times both)
