@@ -125,8 +125,9 @@ def bench_analysis(
 
 @contextmanager
 def reader_paths(*, fast: bool) -> Iterator[None]:
-    """The reader's fast paths on (as shipped) or off: the general walk and checks only, and
-    the prefetch framing walk of every file, as the reader was before them."""
+    """The reader's fast paths on (as shipped) or off: the general walk and checks only, the
+    prefetch framing walk of every file and the garbage collector running during the scan, as
+    the reader was before them."""
     from pursuit_replay import scan, schema
 
     saved = scan._FAST_WALK, schema._FAST_SITES, scan._PREFETCH_FILE_RATIO

@@ -1190,7 +1190,8 @@ def read_log(
     for t in topics:
         if t not in schema.TOPICS:
             raise ValueError(f"{t!r} is not a topic of the log contract")
-    sc = scan_mcap(path, topics=topics if messages else (), limits=limits)
+    with _gc_paused(_FAST_WALK):  # the scan builds no cycle either (lists, views, records)
+        sc = scan_mcap(path, topics=topics if messages else (), limits=limits)
     src = spath
     if warn and sc.truncated:
         warnings.warn(
@@ -1250,16 +1251,18 @@ def read_log(
 
 
 @contextmanager
-def _gc_paused() -> Iterator[None]:
-    """Pause the cyclic garbage collector while a log's JSON becomes arrays.
+def _gc_paused(pause: bool = True) -> Iterator[None]:
+    """Pause the cyclic garbage collector while a log is scanned and its JSON becomes arrays.
 
     Decoding a ``/field`` topic makes millions of floats inside thousands of lists; each
     collection the allocations trigger walks every list built so far (about a sixth of the
-    decoding time, measured). Nothing built here is cyclic, so reference counting frees it all
-    the same; the collector is restored on any exit, as it was.
+    decoding time, measured; about 6 % of a 176-step log's analysis, scan included). Nothing
+    built here is cyclic, so reference counting frees it all the same; the collector is
+    restored on any exit, as it was.
     """
     was = gc.isenabled()
-    gc.disable()
+    if pause:
+        gc.disable()
     try:
         yield
     finally:
