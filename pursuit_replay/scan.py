@@ -572,8 +572,9 @@ class _Walker:
         are walked up to exactly its start and the records after the last from exactly its end,
         the general walk would meet exactly these records between them, and only note them
         (:meth:`defer_chunk`; a message index record is passed over): so they are noted at
-        once, with a few numpy calls. Otherwise (no summary, a summary that says otherwise,
-        anything between the chunks) the whole file is walked record by record.
+        once, with a few numpy calls. The run ends at the first record the summary does not
+        list (a metadata record written before the last chunk, say); what follows is walked
+        record by record, as is the whole file without a summary that says where a chunk is.
         """
         buf = self.buf
         plan = self._summary_plan()
@@ -633,18 +634,23 @@ class _Walker:
                 rec_len > (summary_start - 9 - cand).astype(np.uint64)):
             return None
         nxt = cand + 9 + rec_len.astype(np.int64)
-        if np.any(nxt[:-1] != cand[1:]):
-            return None
+        gap = np.flatnonzero(nxt[:-1] != cand[1:])
+        if gap.size:  # the run ends at the first record the summary does not list
+            cand, op, nxt = cand[: gap[0] + 1], op[: gap[0] + 1], nxt[: gap[0] + 1]
         chunk = op == _OP_CHUNK
+        if not chunk.any():
+            return None
         self._plan_ends = nxt[chunk]
         return int(cand[0]), int(nxt[-1]), cand[chunk], cand[~chunk]
 
     def defer_chunk(self, start: int, body: int, end: int) -> None:
         """The fast walk's :meth:`chunk`: note where the chunk is; :meth:`finish_fast` reads it."""
-        if self.spans is not None:  # a chunk after those the summary listed
-            raise _Unsure()
+        if self.spans is not None:  # a chunk after the run the summary vouched for
+            self.deferred = [tuple(r) for r in self.spans.tolist()]
+            self.index_mark = np.asarray(self.index_mark).tolist()
+            self.spans = None
         self.deferred.append((start, body, end))
-        self.index_mark.append(len(self.index_at))
+        self.index_mark.append(len(self.index_np) + len(self.index_at))
 
     def finish_fast(self) -> None:
         """Read the chunks noted by the fast walk, in file order, as :meth:`chunk` would.
