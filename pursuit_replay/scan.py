@@ -36,6 +36,20 @@ every value checked, is 7.0×. mcap's public ``Writer`` and readers remain the r
 tests hold this parser against (``tests/test_scan.py``, ``tests/test_foreign_writers.py``);
 ``benchmarks/bench_read.py`` prints the figures.
 
+Fast paths, each proven against the general one (``tests/test_scan_fast.py``: the same result
+or the same error on the recorder's logs, mcap ``Writer`` logs of every profile, thousands of
+built layouts and byte edits). A whole file (ending in its footer) is first read by the *fast
+walk*: the summary's chunk indexes say where the chunks and message index records are and each
+chunk's message index says where its messages start; neither is trusted, both are checked as
+chains of records with a few numpy calls over the whole file (every record where the one before
+ends, of the kind expected, the last ending where the chunk or the run ends), and the chunks
+are decompressed and CRC-checked in one pass. Whatever the fast walk does not handle or doubts
+(no summary, definitions or padding between records it vouches for, a message before its
+channel, a cut, any failed check) reads the file again through the general walk, which names
+the problem. The per-site number topics are checked on their bytes in one pass
+(:mod:`pursuit_replay.schema`) and ``/field`` by :func:`field_arrays_fast`, each falling back
+to the general checks when unsure.
+
 Nothing in a log is executed: messages and metadata are JSON, attachments are bytes.
 """
 
@@ -88,6 +102,7 @@ _MSG_HEADER = 2 + 4 + 8 + 8
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
 _SCHEMA_CHANNEL = struct.Struct("<HH")
+_MSG_FAST_HEAD = struct.Struct("<BQHIQ")  # opcode, length, channel id, sequence, log time
 
 _MiB = 1 << 20
 _UNDEFINED: Any = object()
@@ -205,6 +220,10 @@ class _Corrupt(Exception):
     pass
 
 
+class _Unsure(Exception):
+    """The fast walk met something it does not handle: the general walk reads the file again."""
+
+
 def _kind(mode: int) -> str:
     if stat.S_ISDIR(mode):
         return "a directory"
@@ -300,8 +319,22 @@ def _blob(buf: Any, pos: int, end: int, width: struct.Struct) -> tuple[Any, int]
 class _Walker:
     """The state of one scan: definitions, metadata, kept messages."""
 
-    def __init__(self, p: Path, buf: bytes, topics: Collection[str] | None, limits: ScanLimits):
+    def __init__(self, p: Path, buf: bytes, topics: Collection[str] | None, limits: ScanLimits,
+                 *, fast: bool = False):
         self.p = p
+        #: chunks through :meth:`chunk_fast` (any doubt raises; the caller then walks again
+        #: with ``fast=False``, which names any problem)
+        self.fast = fast
+        #: fast walk: (record offset, body, end) of each chunk, read at the end (finish_fast)
+        self.deferred: list[tuple[int, int, int]] = []
+        #: fast walk: offsets of the top-level message index records, and how many came before
+        #: each chunk (those after chunk k and before chunk k + 1 follow chunk k)
+        self.index_at: Any = []
+        self.index_mark: Any = []
+        #: the deferred chunks as an (n, 3) array and the message index records before
+        #: ``index_at``, when :meth:`walk_fast` laid them out at once
+        self.spans: np.ndarray | None = None
+        self.index_np = np.empty(0, np.int64)
         self.buf = buf
         self.topics = None if topics is None else frozenset(topics)
         self.limits = limits
@@ -360,6 +393,8 @@ class _Walker:
         """Walk the top-level records of ``data[start:stop]``; returns where the walk ended (the
         end of the data-end record, or the footer). A record past ``stop`` is a cut."""
         unpack_rec = _REC.unpack_from
+        fast = self.fast
+        chunk = self.defer_chunk if fast else self.chunk
         off = start
         while off < stop:
             if off + 9 > stop:
@@ -370,12 +405,17 @@ class _Walker:
             if nxt > stop:
                 raise _Cut()
             if op == _OP_MESSAGE_INDEX:
-                pass
+                if fast:  # where the chunk's messages are said to start (checked, see finish_fast)
+                    self.index_at.append(off)
             elif op == _OP_CHUNK:
-                self.chunk(off, body, nxt)
+                chunk(off, body, nxt)
             elif op == _OP_MESSAGE:
+                if fast:  # a message outside chunks: the general walk reads the file
+                    raise _Unsure()
                 self.chunk_records(data, body - 9, nxt)
             elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                if fast and self.deferred:  # after a chunk: its order with the chunks' matters
+                    raise _Unsure()
                 self.definition(data, op, body, nxt)
             elif op == _OP_METADATA:
                 name, q = _string(data, body, nxt)
@@ -522,6 +562,308 @@ class _Walker:
         except _Corrupt as exc:
             raise LogError(f"{self._bad(start)}: {exc}") from None
 
+    def walk_fast(self) -> None:
+        """The fast walk's :meth:`records` of the whole file.
+
+        The summary's chunk index records say where every chunk and message index record of
+        the data section starts. Never trusted, only checked: when those offsets, sorted, are
+        records one after the other (each starting where the one before ends, every one a
+        chunk or a message index record, opcode 0x06 or 0x07), the records before the first
+        are walked up to exactly its start and the records after the last from exactly its end,
+        the general walk would meet exactly these records between them, and only note them
+        (:meth:`defer_chunk`; a message index record is passed over): so they are noted at
+        once, with a few numpy calls. The run ends at the first record the summary does not
+        list (a metadata record written before the last chunk, say); what follows is walked
+        record by record, as is the whole file without a summary that says where a chunk is.
+        """
+        buf = self.buf
+        plan = self._summary_plan()
+        if plan is None:
+            self.records(buf, len(MAGIC), len(buf))
+            return
+        first, after, chunks, index = plan
+        if self.records(buf, len(MAGIC), first) != first or self.deferred or len(self.index_at):
+            raise _Unsure()  # a data end before the first chunk, or chunks the summary missed
+        self.spans = np.stack([chunks, chunks + 9, self._plan_ends], axis=1)
+        self.deferred = [(0, 0, 0)] * chunks.size  # counted and tested for truth only
+        self.index_np = index  # records after ``after`` may add to index_at
+        self.index_mark = np.searchsorted(index, chunks)
+        self.records(buf, after, len(buf))
+
+    def _summary_plan(self) -> tuple[int, int, np.ndarray, np.ndarray] | None:
+        """``(first, after, chunk starts, message index starts)`` of the checked run of chunks
+        and message indexes from ``first`` to ``after`` (see :meth:`walk_fast`), or None."""
+        buf = self.buf
+        footer_at = len(buf) - len(MAGIC) - _FOOTER_LENGTH
+        summary_start = _U64.unpack_from(buf, footer_at + 9)[0]
+        if not len(MAGIC) < summary_start < footer_at:
+            return None
+        at, off, unpack = [], summary_start, _REC.unpack_from
+        while off < footer_at:
+            op, length = unpack(buf, off)
+            nxt = off + 9 + length
+            if nxt > footer_at:
+                return None
+            if op == 0x08:  # a chunk index
+                at.append(off)
+            off = nxt
+        if len(at) < 2:
+            return None
+        top = _rows(buf)
+        p = np.asarray(at, np.int64)
+        length = top[p + 1]
+        if np.any(length < 44):
+            return None
+        starts = top[p + 25]
+        map_len = (top[p + 41] & 0xFFFFFFFF).astype(np.int64)
+        if np.any(map_len.astype(np.uint64) + 44 > length) or np.any(map_len % 10):
+            return None
+        entries = map_len // 10
+        m = int(entries.sum())
+        before = np.cumsum(entries) - entries
+        pos = np.repeat(p + 47 - 10 * before, entries) + 10 * np.arange(m)  # each entry's offset
+        index = top[pos]
+        limit = np.uint64(summary_start)
+        if np.any(starts >= limit) or np.any(index >= limit):
+            return None
+        cand = np.sort(np.concatenate([starts, index]).astype(np.int64))  # a repeat: no chain
+        head = top[cand]
+        op = head & 0xFF
+        rec_len = top[cand + 1]
+        if np.any((op != _OP_CHUNK) & (op != _OP_MESSAGE_INDEX)) or np.any(
+                rec_len > (summary_start - 9 - cand).astype(np.uint64)):
+            return None
+        nxt = cand + 9 + rec_len.astype(np.int64)
+        gap = np.flatnonzero(nxt[:-1] != cand[1:])
+        if gap.size:  # the run ends at the first record the summary does not list
+            cand, op, nxt = cand[: gap[0] + 1], op[: gap[0] + 1], nxt[: gap[0] + 1]
+        chunk = op == _OP_CHUNK
+        if not chunk.any():
+            return None
+        self._plan_ends = nxt[chunk]
+        return int(cand[0]), int(nxt[-1]), cand[chunk], cand[~chunk]
+
+    def defer_chunk(self, start: int, body: int, end: int) -> None:
+        """The fast walk's :meth:`chunk`: note where the chunk is; :meth:`finish_fast` reads it."""
+        if self.spans is not None:  # a chunk after the run the summary vouched for
+            self.deferred = [tuple(r) for r in self.spans.tolist()]
+            self.index_mark = np.asarray(self.index_mark).tolist()
+            self.spans = None
+        self.deferred.append((start, body, end))
+        self.index_mark.append(len(self.index_np) + len(self.index_at))
+
+    def finish_fast(self) -> None:
+        """Read the chunks noted by the fast walk, in file order, as :meth:`chunk` would.
+
+        Only the plain case: every chunk zstd (its frame declaring the chunk's size), lz4 or
+        uncompressed, its records filling the chunk record, within the caps, all of them
+        declaring no more than :data:`_BATCH_MAX_BYTES`; anything else raises
+        :class:`_Unsure` (the caller then walks the file again with the general walk, which
+        names any problem). Each chunk is decompressed and its size and CRC checked exactly as
+        :meth:`chunk` does.
+
+        Records inside the chunks. The message index records after each chunk say where its
+        messages start; they are never trusted, only checked: a chunk whose claimed offsets,
+        sorted, start at 0, each at the end of the record before, the last ending at the
+        chunk's end, every one a message record (opcode 0x05, at least the 22 bytes of a
+        message header) holds exactly the records the general walk would find there, one after
+        the other, and nothing else. Such chunks are read with a few numpy calls for the whole
+        file; the chunks up to the last one that fails the check (or has no index) are walked
+        one record at a time first (:meth:`chunk_records_fast`), so every definition and
+        message is taken in file order. A message on a channel not defined by then raises.
+        """
+        chunks = self.deferred
+        if not chunks:
+            return
+        buf, limits = self.buf, self.limits
+        n = len(chunks)
+        spans = self.spans if self.spans is not None else np.array(chunks, np.int64).reshape(n, 3)
+        body, end = spans[:, 1], spans[:, 2]
+        if np.any(body + 40 > end):  # the chunk header with an empty name
+            raise _Unsure()
+        top = _rows(buf)
+        usize = _u64(top, body + 16)
+        name_len = _u64(top, body + 28) & 0xFFFFFFFF
+        zstd = _u64(top, body + 28) == _ZSTD_NAME
+        lz4 = (_u64(top, body + 28) & 0xFFFFFFFFFFFFFF) == _LZ4_NAME
+        if not np.all(zstd | lz4 | (name_len == 0)) or np.any(usize > limits.max_chunk_bytes):
+            raise _Unsure()
+        q = body + 32 + name_len.astype(np.int64)
+        if np.any(q + 8 > end):
+            raise _Unsure()
+        rlen = _u64(top, q)
+        q += 8
+        if np.any(rlen != (end - q).astype(np.uint64)):
+            raise _Unsure()
+        sizes = usize.astype(np.int64)
+        total = self.decompressed + int(sizes.sum())
+        if total > min(limits.max_decompressed_bytes, _BATCH_MAX_BYTES):
+            raise _Unsure()
+        view = memoryview(buf)
+        records = [view[a:b] for a, b in zip(q.tolist(), end.tolist())]
+        sizes_l = sizes.tolist()
+        datas: list[Any]
+        if zstd.all():
+            try:
+                if list(map(zstd_frame_size, records)) != sizes_l:
+                    raise _Unsure()
+                z = self._zstd
+                if z is None:
+                    import zstandard
+
+                    z = self._zstd = zstandard.ZstdDecompressor()
+                datas = list(map(z.decompress, records))
+            except zstd_error:
+                raise _Unsure() from None
+        else:
+            datas = [self._one(r, u, k) for r, u, k in
+                     zip(records, sizes_l, (zstd + 2 * lz4).tolist())]
+        if list(map(len, datas)) != sizes_l:
+            raise _Unsure()
+        crc = _u64(top, body + 24) & 0xFFFFFFFF
+        got = np.fromiter(map(zlib.crc32, datas), np.int64, n)
+        if np.any((crc != 0) & (got != crc.astype(np.int64))):
+            raise _Unsure()
+        self.decompressed = total
+        cat = datas[0] if n == 1 else b"".join(datas)  # the chunks' records laid end to end
+        bases = np.zeros(n + 1, np.int64)
+        np.cumsum(sizes, out=bases[1:])
+        rows = _rows(cat)
+        first, g, nxt = self._checked_index(top, rows, bases)
+        for k in range(first):  # chunks the index does not vouch for: one record at a time
+            self.chunk_records_fast(datas[k], sizes_l[k])
+        if g.size == 0:
+            return
+        cids = _u64(rows, g + 9) & 0xFFFF
+        defined = np.zeros(1 << 16, bool)
+        defined[list(self.buckets)] = True
+        if not defined[cids].all():
+            raise _Unsure()  # a message before its channel: the general walk's business
+        count = self.count
+        self.count = count + int(g.size)
+        times = _u64(rows, g + 15)
+        mv = memoryview(cat)
+        buckets = self.buckets
+        for cid in np.flatnonzero(np.bincount(cids)).tolist():
+            b = buckets[cid]
+            if b is None:
+                continue
+            idx = np.flatnonzero(cids == cid)
+            b[0].extend(times[idx].tolist())
+            b[1].extend([mv[a:e] for a, e in zip((g[idx] + (9 + _MSG_HEADER)).tolist(),
+                                                  nxt[idx].tolist())])
+            b[2].extend((idx + count).tolist())
+
+    def _one(self, records: Any, usize: int, kind: int) -> Any:
+        """One chunk's records decompressed as :meth:`chunk` does (kind 1 zstd, 2 lz4, 0 none)."""
+        if kind == 0:
+            return records
+        if kind == 1:
+            z = self._zstd
+            if z is None:
+                import zstandard
+
+                z = self._zstd = zstandard.ZstdDecompressor()
+            try:
+                if zstd_frame_size(records) != usize:
+                    raise _Unsure()
+                return z.decompress(records)
+            except zstd_error:
+                raise _Unsure() from None
+        return self.decompress(0, b"lz4", records, usize)
+
+    def _checked_index(self, top: np.ndarray, rows: np.ndarray,
+                       bases: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        """``(first, starts, ends)``: chunks ``first:`` are vouched for by their message indexes
+        (see :meth:`finish_fast`); ``starts`` / ``ends`` are where their message records start
+        and end in the chunks' records laid end to end (chunk ``k`` at ``bases[k]``), in file
+        order. ``top`` / ``rows``: :func:`_rows` of the file and of the records."""
+        n = bases.size - 1
+        none = np.empty(0, np.int64)
+        at = self.index_np
+        if self.index_at:
+            at = np.concatenate([at, np.asarray(self.index_at, np.int64)])
+        filled = bases[1:] > bases[:-1]
+        if at.size == 0:
+            return (int(np.flatnonzero(filled)[-1]) + 1 if filled.any() else 0), none, none
+        # the chunk each index record follows (-1: one before the first chunk)
+        owner = np.searchsorted(np.asarray(self.index_mark, np.int64), np.arange(at.size),
+                                side="right") - 1
+        # the walk read each record whole, and the footer follows: 8 bytes at +11 are inside
+        length = _u64(top, at + 1)
+        arrlen = (_u64(top, at + 11) & 0xFFFFFFFF).astype(np.int64)
+        ok = (length >= 6) & (owner >= 0)
+        entries = np.where(ok & (arrlen.astype(np.uint64) <= length - 6), arrlen // 16, 0)
+        m = int(entries.sum())
+        bad = filled.copy()  # until a message is found at the chunk's start
+        if m:
+            before = np.cumsum(entries) - entries
+            pos = np.repeat(at + 23 - 16 * before, entries) + 16 * np.arange(m)
+            offset = _u64(top, pos)
+            c = np.repeat(owner, entries)
+            inside = offset < (bases[c + 1] - bases[c]).astype(np.uint64)
+            bad[c[~inside]] = True
+            c = c[inside]
+            g = bases[c] + offset[inside].astype(np.int64)
+            order = np.argsort(g, kind="stable")
+            g, c = g[order], c[order]
+            end = bases[c + 1]
+            room = end - g
+            head = _u64(rows, np.minimum(g, rows.shape[0] - 1))  # opcode and 7 length bytes
+            length = _u64(rows, np.minimum(g + 1, rows.shape[0] - 1))
+            good = ((room >= 9 + _MSG_HEADER) & ((head & 0xFF) == _OP_MESSAGE)
+                    & (length >= _MSG_HEADER) & (length <= (room - 9).astype(np.uint64)))
+            nxt = g + 9 + np.where(good, length, 0).astype(np.int64)
+            last = np.ones(g.size, bool)
+            last[:-1] = c[1:] != c[:-1]
+            target = np.where(last, end, np.append(g[1:], 0))
+            first_of = np.ones(g.size, bool)
+            first_of[1:] = last[:-1]
+            good &= (nxt == target) & (~first_of | (g == bases[c]))
+            bad[c[first_of & good]] = False
+            bad[c[~good]] = True
+        failed = np.flatnonzero(bad)
+        first = int(failed[-1]) + 1 if failed.size else 0
+        if first == n or not m:
+            return first, none, none
+        keep = c >= first
+        return first, g[keep], nxt[keep]
+
+    def chunk_records_fast(self, data: Any, stop: int) -> None:
+        """:meth:`chunk_records` of a whole decompressed chunk holding only messages on defined
+        channels and schema/channel definitions (what every writer puts in a chunk); anything
+        else (a message before its channel, a padding or private record, a record that does not
+        fit) raises :class:`_Unsure`. One ``unpack`` per message reads its opcode, length,
+        channel and log time at once."""
+        unpack = _MSG_FAST_HEAD.unpack_from
+        get = self.buckets.get
+        view = memoryview(data)
+        count = self.count
+        last = stop - 23  # every message and definition record is at least 23 bytes
+        off = 0
+        while off < stop:
+            if off > last:
+                raise _Unsure()
+            op, length, cid, _seq, log_time = unpack(data, off)
+            nxt = off + 9 + length
+            if nxt > stop:
+                raise _Unsure()
+            if op == _OP_MESSAGE and length >= _MSG_HEADER:
+                b = get(cid, _UNDEFINED)
+                if b is not None:
+                    if b is _UNDEFINED:
+                        raise _Unsure()
+                    b[0].append(log_time)
+                    b[1].append(view[off + 31 : nxt])
+                    b[2].append(count)
+                count += 1
+            elif op == _OP_SCHEMA or op == _OP_CHANNEL:
+                self.definition(data, op, off + 9, nxt)
+            else:
+                raise _Unsure()
+            off = nxt
+        self.count = count
+
     def _bad(self, start: int) -> str:
         return f"{self.p}: corrupt MCAP: the chunk at byte {start}"
 
@@ -555,6 +897,36 @@ except ImportError:  # pragma: no cover - zstandard is a dependency
 PREFETCH_MIN_BYTES = 8 << 20
 #: and at most this much (the chunks are then held at once, not one after another)
 PREFETCH_MAX_BYTES = 512 << 20
+#: a file smaller than ``PREFETCH_MIN_BYTES / _PREFETCH_FILE_RATIO`` is not looked at for
+#: prefetching (its chunks would have to compress more than 8×: telemetry JSON compresses 1.3–5×);
+#: only the speed of such a file's read depends on this, never what is read
+_PREFETCH_FILE_RATIO = 8
+
+
+def _rows(buf: Any) -> np.ndarray:
+    """The bytes ``buf`` as the little-endian uint64 starting at each of its offsets ``0 ..
+    len - 8`` (overlapping, unaligned; no copy)."""
+    if len(buf) < 8:
+        buf = bytes(8)
+    return np.ndarray(shape=(len(buf) - 7,), dtype="<u8", buffer=buf, strides=(1,))
+
+
+def _u64(rows: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """The little-endian uint64 at each of ``pos`` (each ``< len(rows)``) of :func:`_rows`."""
+    return rows[pos]
+
+
+_ZSTD_NAME = np.uint64(int.from_bytes(b"\x04\x00\x00\x00zstd", "little"))
+_LZ4_NAME = np.uint64(int.from_bytes(b"\x03\x00\x00\x00lz4", "little"))
+
+
+#: the fast walk reads files whose chunks declare at most this much in all (their records are
+#: then held at once); larger files go through the general walk, one chunk after another
+_BATCH_MAX_BYTES = 64 << 20
+
+#: walk whole files (ending in a footer) with :meth:`_Walker.chunk_fast` first; False: the
+#: general walk only (the tests compare the two, the benchmark times both)
+_FAST_WALK = True
 
 
 def _prefetch_zstd(buf: bytes, limits: ScanLimits) -> dict[int, bytes]:
@@ -566,10 +938,12 @@ def _prefetch_zstd(buf: bytes, limits: ScanLimits) -> dict[int, bytes]:
     size, a chunk above the caps); a chunk that fails to decompress is left out. The walk then
     uses a prefetched chunk only where it reaches that very record, after the same size, cap
     and CRC checks as any chunk, and decompresses everything else itself (naming any problem).
-    Small files (< :data:`PREFETCH_MIN_BYTES` declared) and one-core machines do not use it.
+    Small files (< :data:`PREFETCH_MIN_BYTES` declared) and one-core machines do not use it;
+    a file under ``PREFETCH_MIN_BYTES / 8`` bytes is not even walked for it (a 176-step log's
+    framing costs about 1.5 ms to walk, for nothing).
     """
     threads = min(4, os.cpu_count() or 1)
-    if threads < 2:
+    if threads < 2 or len(buf) * _PREFETCH_FILE_RATIO < PREFETCH_MIN_BYTES:
         return {}
     try:
         import zstandard
@@ -661,22 +1035,36 @@ def scan_mcap(
         what = "an empty file" if not buf else "its first bytes are not the MCAP magic"
         raise LogError(f"{p}: not an MCAP file ({what})")
     whole = _ends_with_footer(buf)
-    w = _Walker(p, buf, topics, limits)
-    w.prefetched = _prefetch_zstd(buf, limits)
-    truncated = False
-    try:
-        w.records(buf, len(MAGIC), len(buf))
-    except _Cut:
-        if whole:
-            raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None
-        truncated = True
-    except _Corrupt as exc:
-        raise LogError(f"{p}: corrupt MCAP: {exc}") from None
+    prefetched = _prefetch_zstd(buf, limits)
+    w = None
+    if _FAST_WALK and whole and not prefetched:
+        w = _Walker(p, buf, topics, limits, fast=True)
+        w.prefetched = dict(prefetched)
+        try:
+            w.walk_fast()
+            w.finish_fast()
+        except (_Unsure, _Cut, _Corrupt, LogError):
+            w = None  # read again by the general walk below, which names any problem
+    if w is not None:
+        truncated = False
+        _check_summary_crc(p, buf)
     else:
-        if not whole:
-            truncated = True  # the data end read, the summary or footer cut
+        w = _Walker(p, buf, topics, limits)
+        w.prefetched = prefetched
+        truncated = False
+        try:
+            w.records(buf, len(MAGIC), len(buf))
+        except _Cut:
+            if whole:
+                raise LogError(f"{p}: corrupt MCAP: a record runs past the end of the file") from None
+            truncated = True
+        except _Corrupt as exc:
+            raise LogError(f"{p}: corrupt MCAP: {exc}") from None
         else:
-            _check_summary_crc(p, buf)
+            if not whole:
+                truncated = True  # the data end read, the summary or footer cut
+            else:
+                _check_summary_crc(p, buf)
     messages: dict[int, tuple[np.ndarray, list[memoryview]]] = {}
     order: dict[int, np.ndarray] = {}
     for cid, b in w.buckets.items():
@@ -808,7 +1196,8 @@ def read_log(
     for t in topics:
         if t not in schema.TOPICS:
             raise ValueError(f"{t!r} is not a topic of the log contract")
-    sc = scan_mcap(path, topics=topics if messages else (), limits=limits)
+    with _gc_paused(_FAST_WALK):  # the scan builds no cycle either (lists, views, records)
+        sc = scan_mcap(path, topics=topics if messages else (), limits=limits)
     src = spath
     if warn and sc.truncated:
         warnings.warn(
@@ -868,16 +1257,18 @@ def read_log(
 
 
 @contextmanager
-def _gc_paused() -> Iterator[None]:
-    """Pause the cyclic garbage collector while a log's JSON becomes arrays.
+def _gc_paused(pause: bool = True) -> Iterator[None]:
+    """Pause the cyclic garbage collector while a log is scanned and its JSON becomes arrays.
 
     Decoding a ``/field`` topic makes millions of floats inside thousands of lists; each
     collection the allocations trigger walks every list built so far (about a sixth of the
-    decoding time, measured). Nothing built here is cyclic, so reference counting frees it all
-    the same; the collector is restored on any exit, as it was.
+    decoding time, measured; about 6 % of a 176-step log's analysis, scan included). Nothing
+    built here is cyclic, so reference counting frees it all the same; the collector is
+    restored on any exit, as it was.
     """
     was = gc.isenabled()
-    gc.disable()
+    if pause:
+        gc.disable()
     try:
         yield
     finally:
