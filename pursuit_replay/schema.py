@@ -723,17 +723,19 @@ def decode_messages(topic: str, payloads: Sequence[Any], *, source: str = "") ->
 
 
 def _decode_messages(topic: str, payloads: Sequence[Any], source: str) -> tuple[list[dict], bytes | None]:
-    """:func:`decode_messages` and the bytes it decoded in one piece (``[`` payloads joined by
-    ``,`` ``]``), or None when it decoded the messages one by one."""
+    """:func:`decode_messages` and the payloads joined in one piece (``[`` payloads joined by
+    ``,`` ``]``, for the byte checks of :func:`_number_arrays_fast`), or None for big messages.
+
+    Each payload is decoded by itself: decoding them joined would accept payloads that are no
+    JSON value alone but add up to one (half an object in one message, the rest and a second
+    object in the next: as many objects as messages, at the wrong log times)."""
     import orjson
 
     joined = None
     try:
-        if payloads and sum(len(p) for p in payloads[:4]) > 4 * 65536:
-            msgs = [orjson.loads(p) for p in payloads]  # big messages (/field): no joined copy
-        else:
-            joined = b"[" + b",".join(payloads) + b"]"
-            msgs = orjson.loads(joined)
+        msgs = list(map(orjson.loads, payloads))
+        if payloads and sum(len(p) for p in payloads[:4]) <= 4 * 65536:
+            joined = b"[" + b",".join(payloads) + b"]"  # no copy of big messages (/field)
     except orjson.JSONDecodeError:
         for i, p in enumerate(payloads):
             try:

@@ -610,3 +610,30 @@ def test_a_small_file_is_not_walked_for_prefetch(synthetic, monkeypatch):
     monkeypatch.setattr(scan_mod, "PREFETCH_MIN_BYTES", 8 * len(buf))  # now it looks
     with pytest.raises(AssertionError, match="walked"):
         scan_mod._prefetch_zstd(buf, scan_mod.DEFAULT_LIMITS)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_payloads_that_are_json_only_joined_are_refused(tmp_path, monkeypatch, fast):
+    """A message whose payload is half an object, the next holding the rest and a second
+    object: joined they decode to as many objects as there are messages (at the wrong log
+    times), alone they are not JSON. Both checkers refuse it, naming the message."""
+    from pursuit_replay import schema as schema_module
+    from pursuit_replay.errors import LogError
+    from pursuit_replay.scan import read_log
+
+    monkeypatch.setattr(schema_module, "_FAST_SITES", fast)
+    golden = Path(__file__).resolve().parent.parent / "fixtures" / "golden.mcap"
+    content = read_content(golden.read_bytes())
+    topic = "/frontal_points/estimate"
+    cid = next(c.id for c in content.channels.values() if c.topic == topic)
+    mine = [i for i, m in enumerate(content.messages) if m.channel_id == cid]
+    data = [content.messages[i].data for i in mine[:3]]
+    cut = data[0].index(b",", data[0].index(b"["))  # inside the first array of step 0
+    # payloads 0 and 1: step 0 cut in two; payload 2: steps 1 and 2
+    spliced = [data[0][:cut], data[0][cut + 1:], data[1] + b"," + data[2]]
+    for i, payload in zip(mine, spliced):
+        content.messages[i].data = payload
+    path = tmp_path / "spliced.mcap"
+    path.write_bytes(write_python(content, Profile("spliced")))
+    with pytest.raises(LogError, match=r"topic /frontal_points/estimate: message 0 is not valid JSON"):
+        read_log(path, [topic], warn=False)
