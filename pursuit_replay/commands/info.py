@@ -180,11 +180,19 @@ def run(args: argparse.Namespace) -> int:
         try:
             log = open_log(args.log)
         except LogError as exc:
+            # only a channel of another encoding may be an export; look at the file again
+            # after this handler has let go of the failed read
+            if "has message encoding" not in str(exc):
+                raise
+            error = exc
+        else:
+            error = None
+        if error is not None:
             what = _export_kind(args.log)
             if what is None:
-                raise
+                raise error
             raise LogError(f"{args.log}: {what}, not a mission log: open it in Foxglove (with "
-                           "its .layout.json); `info` reads the mission log it came from") from exc
+                           "its .layout.json); `info` reads the mission log it came from")
     for w in caught:  # one line each, no Python warning boilerplate
         kind = "truncated" if issubclass(w.category, TruncatedLogWarning) else "warning"
         print(f"pursuit-replay info: {kind}: {w.message}", file=sys.stderr)
@@ -207,7 +215,7 @@ def _export_kind(path: str) -> str | None:
 
     try:
         sc = scan_mcap(path, topics=())
-    except (PursuitError, OSError):
+    except (PursuitError, OSError, MemoryError):  # only a hint: the read's own error stands
         return None
     foxglove = sorted({sc.schemas[c.schema_id].name for c in sc.channels.values()
                        if c.message_encoding == "protobuf" and c.schema_id in sc.schemas
