@@ -320,18 +320,24 @@ def test_layouts_read_and_fail_the_same(name, tmp_path, monkeypatch):
         assert count.indexed == 3  # the fast walk read it, through the index (whole files only)
 
 
-@pytest.mark.parametrize("limits", [
-    scan_mod.ScanLimits(max_chunk_bytes=200), scan_mod.ScanLimits(max_decompressed_bytes=3000),
-    scan_mod.ScanLimits(max_chunk_bytes=1000, max_decompressed_bytes=20_000),
-    scan_mod.ScanLimits(max_idle_records=1)])
-def test_caps_refuse_the_same(limits, synthetic, tmp_path):
+_SIZE_CAPPED = ["LogError", "LogError", "read"]  # the synthetic log (two chunkings) refused
+
+
+@pytest.mark.parametrize("limits, expected", [
+    (scan_mod.ScanLimits(max_chunk_bytes=200), _SIZE_CAPPED),
+    (scan_mod.ScanLimits(max_decompressed_bytes=3000), _SIZE_CAPPED),
+    (scan_mod.ScanLimits(max_chunk_bytes=1000, max_decompressed_bytes=20_000), _SIZE_CAPPED),
+    (scan_mod.ScanLimits(max_idle_records=1), ["read", "read", "read"])])  # one private record
+def test_caps_refuse_the_same(limits, expected, synthetic, tmp_path):
     """Caps below what a log declares: the same refusal (or read) through either walk."""
+    kinds = []
     for size in (900, 1 << 20):
         path = tmp_path / f"caps{size}.mcap"
         path.write_bytes(write_python(read_content(synthetic.read_bytes()), Profile("z", chunk_size=size)))
-        _same_scans(path, [None, ()], limits)
+        kinds.append(_same_scans(path, [None, ()], limits))
     path.write_bytes(mcap_file(*LAYOUTS["private record in a chunk"]()))
-    _same_scans(path, [None], limits)
+    kinds.append(_same_scans(path, [None], limits))
+    assert kinds == expected  # and both walks refuse (or read) alike, every time
 
 
 def _with_summary(data: bytes, rng: np.random.Generator) -> bytes:
@@ -418,11 +424,14 @@ def test_summary_edits_read_the_same(synthetic, tmp_path):
     struct.pack_into("<I", data, len(data) - 8 - 4, 0)
     rng = np.random.default_rng(11)
     path = tmp_path / "summary.mcap"
+    kinds = []
     for i in rng.choice(spots, size=500, replace=False):
         b = bytearray(data)
         b[i] = (b[i] + int(rng.integers(1, 256))) % 256
         path.write_bytes(bytes(b))
-        _same_scans(path, [None, ("/frontal_points/truth",)])
+        kinds.append(_same_scans(path, [None, ("/frontal_points/truth",)]))
+    # the data section is intact: a lying summary never stops the log from being read
+    assert kinds == ["read"] * 500, sorted(set(kinds))
 
 
 @pytest.mark.parametrize("crcs", [False, True])
