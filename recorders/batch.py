@@ -428,6 +428,18 @@ class _BatchFilter:
         np.maximum(v, 0.0, out=v)
         return pred, v, P0
 
+    def _measurements(
+        self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A step's measurements ``z`` (B, m), its delivered rows (a lost packet or a non-finite
+        value: not delivered) and which missions have every row; the step's gradient set."""
+        z = np.concatenate([z_phi, z_q], axis=1)
+        rows = np.concatenate([sensor, sensor], axis=1)
+        rows &= np.isfinite(z)
+        if self._Gt is not None:
+            self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
+        return z, rows, rows.all(axis=1)
+
     def step(
         self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -436,12 +448,7 @@ class _BatchFilter:
             return self._step_batched(t, z_phi, z_q, sensor)
         big_n, n, m, p = self.N, self.n, self.m, self.p
         nb = self.B
-        z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
-        rows = np.concatenate([sensor, sensor], axis=1)
-        rows &= np.isfinite(z)
-        full = rows.all(axis=1)
-        if self._Gt is not None:
-            self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
+        z, rows, full = self._measurements(t, z_phi, z_q, sensor)
         H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
         x = self.x
         innov = z - self._mv(H, x)
@@ -587,12 +594,7 @@ class _BatchFilter:
         """
         n, m, p = self.n, self.m, self.p
         nb = self.B
-        z = np.concatenate([z_phi, z_q], axis=1)  # (B, m)
-        rows = np.concatenate([sensor, sensor], axis=1)
-        rows &= np.isfinite(z)
-        full = rows.all(axis=1)
-        if self._Gt is not None:
-            self._set_gradient(self._Gt[t if self._Gt.shape[0] > 1 else 0])
+        z, rows, full = self._measurements(t, z_phi, z_q, sensor)
         H, R, Sz, AC = self._H, self._R, self._Sz, self._AC
         sh = self.shared
         n_sh = 0
