@@ -428,6 +428,17 @@ class _BatchFilter:
         np.maximum(v, 0.0, out=v)
         return pred, v, P0
 
+    def _shared_moments(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``Σ = H P Hᵀ + R``, ``A_C P`` and ``(M; Y) = A_C P Hᵀ + S_z`` of the shared
+        covariance ``P``, by the single filter's operations in its order."""
+        H = self._H
+        sigma = H @ (P @ H.T)
+        sigma += self._R
+        ACP = self._AC @ P
+        MY = ACP @ H.T
+        MY += self._Sz
+        return sigma, ACP, MY
+
     def _measurements(
         self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -464,12 +475,7 @@ class _BatchFilter:
         own = ~sh
         if sh.any():
             P = self.P_shared
-            PHt = P @ H.T
-            sigma = H @ PHt
-            sigma += R
-            ACP = AC @ P
-            MY = ACP @ H.T
-            MY += Sz
+            sigma, ACP, MY = self._shared_moments(P)
             idx = np.flatnonzero(sh)
             xs = x[idx]
             pred = self._mv(AC, xs)
@@ -609,12 +615,7 @@ class _BatchFilter:
         acx = hx[:, m:]
         if n_sh:  # the shared covariance: one recursion and one gain for these missions
             P = self.P_shared
-            PHt = P @ H.T
-            sigma = H @ PHt
-            sigma += R
-            ACP = AC @ P
-            MY = ACP @ H.T
-            MY += Sz
+            sigma, ACP, MY = self._shared_moments(P)
             solT = self._solve(sigma, self._zero_m, MY.T, t)
             gainT = solT[1:].T  # ((M; Y) Σ⁻¹)ᵀ
             v_sh = self._advance_shared(P, ACP, MY, solT)

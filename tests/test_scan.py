@@ -355,6 +355,19 @@ def test_fast_field_path_nulls_integers_and_one_changed_message():
     assert _both([])[1] is None
 
 
+def random_byte_edits(rng, base, alphabet, count):
+    """``count`` copies of the payloads ``base``, each with one of them given one or two bytes
+    drawn from ``alphabet`` at random places."""
+    for _ in range(count):
+        k = int(rng.integers(len(base)))
+        p = bytearray(base[k])
+        for _ in range(int(rng.integers(1, 3))):
+            p[int(rng.integers(len(p)))] = alphabet[int(rng.integers(len(alphabet)))]
+        payloads = list(base)
+        payloads[k] = bytes(p)
+        yield payloads
+
+
 def test_fast_field_path_random_byte_edits():
     """Random one-byte edits with JSON-significant characters: never a disagreement (fixed seed;
     each of 3,000 edits is checked exactly, no statistics)."""
@@ -362,13 +375,7 @@ def test_fast_field_path_random_byte_edits():
     base = _field_payloads(n=2, ny=2, nx=3, seed=1)
     alphabet = b'0123456789-+.eE,[]{}":ntrueflsa \\'
     answered = 0
-    for _ in range(3000):
-        k = int(rng.integers(len(base)))
-        p = bytearray(base[k])
-        for _ in range(int(rng.integers(1, 3))):
-            p[int(rng.integers(len(p)))] = alphabet[int(rng.integers(len(alphabet)))]
-        payloads = list(base)
-        payloads[k] = bytes(p)
+    for payloads in random_byte_edits(rng, base, alphabet, 3000):
         answered += _agree(payloads)
     assert answered > 100  # many edits keep a valid field (digits for digits): the path is used
 

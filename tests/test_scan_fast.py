@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 from _reencode import Profile, read_content, write_python
 from test_foreign_writers import PYTHON_PROFILES
+from test_scan import random_byte_edits
 from test_hostile_logs import MAGIC, chunk, mcap_file, metadata_record, record, string
 from test_scan import channel_rec, message_index, message_rec, schema_rec
 
@@ -592,13 +593,7 @@ def test_fast_number_checks_random_byte_edits():
     base = _payloads(n=3, sites=2, seed=5)
     alphabet = b'0123456789-+.eE,[]{}":ntrueflsa \\_p'
     answered = 0
-    for _ in range(4000):
-        k = int(rng.integers(len(base)))
-        p = bytearray(base[k])
-        for _ in range(int(rng.integers(1, 3))):
-            p[int(rng.integers(len(p)))] = alphabet[int(rng.integers(len(alphabet)))]
-        payloads = list(base)
-        payloads[k] = bytes(p)
+    for payloads in random_byte_edits(rng, base, alphabet, 4000):
         answered += _fast_answers(TOPIC, payloads, sites=2)
     assert answered > 400
 
