@@ -8,23 +8,26 @@ mission of a batch still gets its own log, written exactly as
 ``close``); only the per-step path is replaced. Given the same numbers, the file is the same
 bytes as a single mission's (tests/test_batch.py checks it).
 
-Column-wise encoding. A step's messages are encoded for the whole batch at once: each field is
-one ``orjson.dumps`` of its ``(B, N)`` array (the same shortest round-trip decimals, ``null``
-for NaN, ``true``/``false``, as the per-message encoding), split into its B rows, and each
-message is one ``bytes.join`` of a fixed template ``{"step":t,"name":[row],...}`` (the field
-order of :mod:`pursuit_replay.schema`). The reference topic, identical across a batch that
-shares its reference FPs, is encoded once per step for all missions.
+Column-wise encoding. A step's messages are encoded for the whole batch at once: every float
+field of every topic is one row of one ``(B·F, N)`` array encoded by one ``orjson.dumps`` (the
+booleans by a second; the same shortest round-trip decimals, ``null`` for NaN,
+``true``/``false``, as the per-message encoding), split into its rows, and each message is one
+``bytes.join`` of a fixed template ``{"step":t,"name":[row],...}`` (the field order of
+:mod:`pursuit_replay.schema`). The reference topic, identical across a batch that shares its
+reference FPs, is encoded once for the whole batch.
 
-Column-wise framing. With one chunk per step (``flush_every=1``, the default) the MCAP records
-of a step are framed for the whole batch at once (:class:`_BatchChunks`): the Message heads,
-Chunk heads, Message and Chunk indexes of the B logs are NumPy structured arrays filled in one
-pass, each log's chunk body is one ``bytes.join`` and reaches its file by one ``os.write``. The
-bytes are those of :class:`MissionRecorder`'s writer (tests/test_batch.py compares them).
+Column-wise framing. With one or two steps a chunk (``flush_every`` 1 or 2) the MCAP records
+are framed for the whole batch at once (:class:`_BatchChunks`): the Message heads, Chunk
+heads, Message and Chunk indexes of the B logs are NumPy structured arrays filled in one pass,
+each log's chunk body is one ``bytes.join`` and reaches its file by one ``os.write``. The bytes
+are those of :class:`MissionRecorder`'s writer with the same ``flush_every`` (tests/test_batch.py
+compares them); a chunk the fast path does not frame (larger than the chunk size) goes through
+the writers' own path.
 
 Crash safety is the recorder's: with ``flush_every=1`` each step ends with one chunk per log
 handed to the operating system, so a SIGKILL loses at most the step being written, in every
-log of the batch. ``flush_every=2`` halves the chunk and compression work and loses at most the
-last 2 steps (the writers' general path). ``compression`` ``"zstd"`` (default, at
+log of the batch; with ``flush_every=2`` (what campaigns write) at most the last 2 steps.
+``compression`` ``"zstd"`` (default, at
 :data:`recorders.recorder.ZSTD_LEVEL`, the bytes of a single mission's log), ``"lz4"`` (needs
 the ``lz4`` package; readers too) or ``"none"``.
 """
