@@ -504,13 +504,12 @@ class Campaign:
         if self._origin is None:
             from .recipes import mission_geo_origin, mission_time_origin
 
-            source = self.scenario_set().source
-            attrs = getattr(source, "attrs", None) or {}
-            coords = getattr(source, "coords", None)
-            ys = coords.get("y") if coords is not None else None
+            sset = self.scenario_set()
+            attrs = sset.origin_attrs
+            ys = sset.grid_y
             origin = dict(mission_time_origin(self.recipe, attrs))
             origin.update(mission_geo_origin(
-                self.recipe, attrs, length_units=self.scenario(task.instance).length_units,
+                self.recipe, attrs, length_units=sset.length_units,
                 extent_y=None if ys is None else float(ys[-1] - ys[0])))
             self._origin = origin
         return self._origin

@@ -23,7 +23,11 @@ same omniscient projector applied to φ_k (§6.2.2) and the measurement function
 The expensive part (projection and identification, and each held-out instance's truth FPs) is
 cached on disk as ``.npz`` files (``allow_pickle=False``) in ``$PURSUIT_REPLAY_CACHE`` (default
 ``~/.cache/pursuit_replay``) under ``scenarios/``, keyed by a SHA-256 of the recipe's relevant
-parameters, so a sweep's workers and later runs reuse it.
+parameters, so a sweep's workers and later runs reuse it. For field datasets each held-out
+member's field is cached too, as a raw ``.npy`` that missions read through a memory map; a set
+built when all of that is cached does not load the ensemble at all until something asks for
+:attr:`ScenarioSet.source` (a sweep's parent and workers then start in milliseconds instead of
+the seconds an ensemble takes to load or generate).
 
 References
 ----------
@@ -41,7 +45,7 @@ import os
 import sys
 import tempfile
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -353,6 +357,12 @@ class ScenarioSet:
         mean(|G|) over sites and steps: ``r_phi = r_phi_scaled * mean_abs_G**2``.
     key
         The cache key (:func:`scenario_key`).
+    source
+        The recipe's source, loaded on first use when the set was built from the cache.
+    origin_attrs, grid_x, grid_y
+        The source's attributes a mission's time and geo origin come from, and the model
+        grid (field datasets; None for the chained mass): kept with the cache, so the source
+        need not be loaded for them.
     """
 
     recipe: Recipe
@@ -373,13 +383,34 @@ class ScenarioSet:
     scalar_units: str
     key: str
     use_cache: bool = True
-    source: Any = field(default=None, repr=False, compare=False)
+    _source: Any = field(default=None, repr=False, compare=False)
     #: the projection the source supplies itself (None: computed by the projector)
     given_projection: Any = field(default=None, repr=False, compare=False)
+    #: loads the source on first use (a field dataset's set built from the cache, see
+    #: :func:`build_scenarios`); None when ``_source`` is given
+    _source_loader: Callable[[], Any] | None = field(default=None, repr=False, compare=False)
+    #: the source's attributes a mission's time and geo origin come from (``time_origin``,
+    #: ``time_units``, ``lat_origin``, ``lon_origin``, ``lat0``; those it has)
+    origin_attrs: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    #: the model grid's coordinates (field datasets; None for the chained mass)
+    grid_x: np.ndarray | None = field(default=None, repr=False, compare=False)
+    grid_y: np.ndarray | None = field(default=None, repr=False, compare=False)
     _truth: dict[int, tuple[np.ndarray, np.ndarray]] = field(
         default_factory=dict, repr=False, compare=False
     )
     _memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def source(self) -> Any:
+        """The recipe's source (an ensemble ``xarray.Dataset``, or a ChainedMass). A field
+        dataset's set built from the cache loads it here, on first use: missions on cached
+        instances never need it (their truth FPs and fields are cached per instance)."""
+        if self._source is not None:
+            return self._source
+        src = self._memo.get("source")
+        if src is None and self._source_loader is not None:
+            src = self._memo["source"] = self._source_loader()
+        return src
 
     @property
     def dataset(self) -> str:
@@ -505,14 +536,75 @@ def _load_source(recipe: Recipe, ensemble: Any = None) -> tuple[Any, Any]:
     else:
         src = ensembles.validate_ensemble(src)
         n_members = int(src.sizes["member"])
+    _check_split(recipe, n_members)
+    return src, given
+
+
+def _check_split(recipe: Recipe, n_members: int) -> None:
     split = recipe.split
     need = max(max(split.identification), max(split.simulation)) + 1
     if need > n_members:
         raise RecipeError(
             f"{recipe.origin}: [split] uses member position {need - 1} but the ensemble "
-            f"{spec.source!r} has only {n_members} members; use fewer instances"
+            f"{recipe.dataset.source!r} has only {n_members} members; use fewer instances"
         )
-    return src, given
+
+
+#: the source attributes a mission's time and geo origin are read from
+#: (:func:`recorders.recipes.mission_time_origin`, :func:`~recorders.recipes.mission_geo_origin`)
+_ORIGIN_ATTRS = ("time_origin", "time_units", "lat_origin", "lon_origin", "lat0")
+
+
+def _source_meta(src: Any, given: Any) -> dict[str, Any]:
+    """What a scenario set needs of its source besides the cached arrays: whether it gives
+    its own projection, its member count, units and names, origin attributes and grid."""
+    attrs = getattr(src, "attrs", None) or {}
+    origin: dict[str, Any] = {}
+    for k in _ORIGIN_ATTRS:
+        if k in attrs:
+            v = attrs[k]
+            v = v.item() if isinstance(v, np.generic) else v
+            if isinstance(v, (str, int, float)) and not isinstance(v, bool):
+                origin[k] = v
+    if given is not None:
+        return {"given": True, "n_members": int(given.p_tilde.shape[0]),
+                "length_units": str(_attr(src, "length_units", "m")),
+                "scalar_name": str(_attr(src, "scalar_name", "phi")),
+                "scalar_units": str(_attr(src, "scalar_units", "1")),
+                "origin_attrs": origin, "grid_x": None, "grid_y": None}
+    return {"given": False, "n_members": int(src.sizes["member"]),
+            "length_units": str(src.attrs.get("length_units", src["x"].attrs.get("units", "L"))),
+            "scalar_name": str(src.attrs.get("scalar_name", "phi")),
+            "scalar_units": str(src.attrs.get("scalar_units", "1")),
+            "origin_attrs": origin,
+            "grid_x": np.asarray(src["x"].values, float),
+            "grid_y": np.asarray(src["y"].values, float)}
+
+
+def _meta_arrays(meta: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """:func:`_source_meta` as plain arrays for the core cache (one JSON text, the grid)."""
+    text = {k: v for k, v in meta.items() if k not in ("grid_x", "grid_y")}
+    out = {"source_meta": np.asarray(json.dumps(text, sort_keys=True))}
+    if meta["grid_x"] is not None:
+        out["grid_x"], out["grid_y"] = meta["grid_x"], meta["grid_y"]
+    return out
+
+
+def _cached_meta(cached: Mapping[str, np.ndarray]) -> dict[str, Any] | None:
+    """:func:`_source_meta` back from the core cache, or None (not there, or not whole)."""
+    try:
+        meta = json.loads(str(cached["source_meta"]))
+        keys = ("given", "n_members", "length_units", "scalar_name", "scalar_units",
+                "origin_attrs")
+        if not isinstance(meta, dict) or any(k not in meta for k in keys):
+            return None
+        meta["grid_x"] = np.asarray(cached["grid_x"], float) if "grid_x" in cached else None
+        meta["grid_y"] = np.asarray(cached["grid_y"], float) if "grid_y" in cached else None
+        if not meta["given"] and (meta["grid_x"] is None or meta["grid_y"] is None):
+            return None
+        return meta
+    except (KeyError, ValueError, TypeError):
+        return None
 
 
 def _check_options(recipe: Recipe, options: dict[str, Any]) -> None:
@@ -727,15 +819,27 @@ def build_scenarios(
             f"{recipe.origin}: instances {bad} are not simulation instances of the recipe "
             f"(held-out members: {list(recipe.split.simulation)})"
         )
-    if ensemble is None:
-        _say(progress, f"building the {recipe.dataset.source} ensemble")
-    src, given = _load_source(recipe, ensemble)
     key = scenario_key(recipe, ensemble=ensemble)
     core_path = cache_dir() / f"{recipe.name}-{key}.npz"
 
     cached = _load_npz(core_path) if use_cache else None
     if cached is not None and str(cached.get("key", "")) != key:
         cached = None
+    meta = _cached_meta(cached) if cached is not None and ensemble is None else None
+    lazy = (meta is not None and not meta["given"]
+            and all(_truth_path(recipe, key, k).is_file() and _field_path(recipe, key, k).is_file()
+                    for k in todo))
+    if lazy:  # everything a mission needs is cached: the source loads only if asked for
+        options = {k: _thaw(v) for k, v in recipe.dataset.options}
+        if options:
+            _check_options(recipe, options)
+        _check_split(recipe, int(meta["n_members"]))
+        src, given = None, None
+    else:
+        if ensemble is None:
+            _say(progress, f"building the {recipe.dataset.source} ensemble")
+        src, given = _load_source(recipe, ensemble)
+        meta = _source_meta(src, given)
     if cached is not None:
         _say(progress, f"projection and identification from the cache {core_path}")
         model = StochasticModel.from_arrays(cached, prefix="model_")
@@ -760,22 +864,15 @@ def build_scenarios(
             arrays.update(model.to_arrays(prefix="model_"))
             arrays.update(local.to_arrays(prefix="local_"))
             arrays["key"] = np.asarray(key)
+            arrays.update(_meta_arrays(meta))
             _save_npz(core_path, arrays)
 
     from .ensembles.chained_mass import ChainedMass
 
     exact = None
-    if given is not None:
-        if isinstance(src, ChainedMass):  # the true system, for the "exact" controller
-            exact = (np.asarray(src.A_d, float), np.asarray(src.C_d, float),
-                     np.asarray(src.Q_d, float))
-        length_units = str(_attr(src, "length_units", "m"))
-        scalar_name = str(_attr(src, "scalar_name", "phi"))
-        scalar_units = str(_attr(src, "scalar_units", "1"))
-    else:
-        length_units = str(src.attrs.get("length_units", src["x"].attrs.get("units", "L")))
-        scalar_name = str(src.attrs.get("scalar_name", "phi"))
-        scalar_units = str(src.attrs.get("scalar_units", "1"))
+    if isinstance(src, ChainedMass):  # the true system, for the "exact" controller
+        exact = (np.asarray(src.A_d, float), np.asarray(src.C_d, float),
+                 np.asarray(src.Q_d, float))
 
     sset = ScenarioSet(
         recipe=recipe,
@@ -791,13 +888,17 @@ def build_scenarios(
         excluded_members=tuple(int(k) for k in np.asarray(core["excluded"])),
         identification_rms=float(core["identification_rms"]),
         mean_abs_G=float(core["mean_abs_G"]),
-        length_units=length_units,
-        scalar_name=scalar_name,
-        scalar_units=scalar_units,
+        length_units=meta["length_units"],
+        scalar_name=meta["scalar_name"],
+        scalar_units=meta["scalar_units"],
         key=key,
         use_cache=use_cache,
-        source=src,
+        _source=src,
         given_projection=given,
+        _source_loader=(lambda: _load_source(recipe)[0]) if lazy else None,
+        origin_attrs=dict(meta["origin_attrs"]),
+        grid_x=meta["grid_x"],
+        grid_y=meta["grid_y"],
     )
     if core.get("references") is not None:
         sset._memo["references"] = core["references"]
@@ -813,22 +914,25 @@ def build_scenarios(
                             file=sys.stderr)
         for k in iterator:
             sset.truth(k)
+            if use_cache:
+                _member_field(sset, k)  # each held-out member's field, cached for the workers
     return sset
 
 
 def _truth(sset: ScenarioSet, k: int) -> tuple[np.ndarray, np.ndarray]:
     """p̃_k and the FP positions of held-out instance k (cached on disk for field datasets)."""
-    src = sset.source
     if sset.given_projection is not None:
         p = np.asarray(sset.given_projection.p_tilde[k], float)
         pos = sset.p_bar + sset.g_n * p[:, :, None]
         return p, pos
-    path = cache_dir() / f"{sset.recipe.name}-{sset.key}-truth-{k:04d}.npz"
+    path = _truth_path(sset.recipe, sset.key, k)
     if sset.use_cache:
         cached = _load_npz(path)
         if cached is not None and str(cached.get("key", "")) == sset.key:
             return np.asarray(cached["p_tilde"], float), np.asarray(cached["positions"], float)
     from . import projector
+
+    src = sset.source
 
     refs = sset._memo.get("references")
     if refs is None:  # loaded from the cache: the same references, rebuilt from their arrays
@@ -844,6 +948,42 @@ def _truth(sset: ScenarioSet, k: int) -> tuple[np.ndarray, np.ndarray]:
     return p_tilde, positions
 
 
+def _truth_path(recipe: Recipe, key: str, k: int) -> Path:
+    return cache_dir() / f"{recipe.name}-{key}-truth-{k:04d}.npz"
+
+
+def _field_path(recipe: Recipe, key: str, k: int) -> Path:
+    return cache_dir() / f"{recipe.name}-{key}-field-{k:04d}.npy"
+
+
+def _member_field(sset: ScenarioSet, k: int) -> np.ndarray:
+    """φ_k ``(T, ny, nx)`` of a field dataset's held-out member, in the ensemble's own
+    floating type. With the cache, it is a read-only memory map of a raw ``.npy`` file
+    (``allow_pickle=False``; written once, atomically), so every worker process shares one
+    copy through the page cache and never loads the ensemble for it."""
+    shape = (sset.n_steps, int(sset.grid_y.size), int(sset.grid_x.size))  # type: ignore[union-attr]
+    path = _field_path(sset.recipe, sset.key, k)
+    if sset.use_cache and path.is_file():
+        try:
+            phi = np.load(path, mmap_mode="r", allow_pickle=False)
+            if phi.shape == shape and phi.dtype in (np.float32, np.float64):
+                return phi
+        except (OSError, ValueError):
+            pass  # unreadable: written again below
+    phi = sset.source["phi"].isel(member=k).transpose("time", "y", "x").values
+    if sset.use_cache:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.save(f, np.ascontiguousarray(phi), allow_pickle=False)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    return phi
+
+
 def _unpack_projection(res: Any) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(res.p_tilde, float)
     pos = np.asarray(res.positions, float)
@@ -855,8 +995,8 @@ def _unpack_projection(res: Any) -> tuple[np.ndarray, np.ndarray]:
 def _instance_field(
     sset: ScenarioSet, k: int, p_tilde: np.ndarray
 ) -> tuple[Callable[[int, np.ndarray], np.ndarray], Callable[[int], Any] | None]:
-    src = sset.source
     if sset.given_projection is not None:
+        src = sset.source
         measure = ChainedMassField(sset.level, sset.G, sset.p_bar, sset.g_n, p_tilde)
         snapshot = None
         if sset.recipe.record_field:
@@ -867,11 +1007,11 @@ def _instance_field(
             snapshot = _Snapshot(fld["x"].values, fld["y"].values,
                                  np.asarray(fld["phi"].isel(member=0).values, float))
         return measure, snapshot
-    # the member's field as the ensemble holds it (a view, float32 for the built-in ensembles:
-    # BilinearField interpolates in float64 all the same, and the snapshot converts its copy)
-    phi = src["phi"].isel(member=k).transpose("time", "y", "x").values
-    x = np.asarray(src["x"].values, float)
-    y = np.asarray(src["y"].values, float)
+    # the member's field as the ensemble holds it (a view or a memory map, float32 for the
+    # built-in ensembles: BilinearField interpolates in float64 all the same, and the snapshot
+    # converts its copy)
+    phi = _member_field(sset, k)
+    x, y = sset.grid_x, sset.grid_y
     measure = BilinearField(x, y, phi)
     snapshot = _Snapshot(x, y, phi) if sset.recipe.record_field else None
     return measure, snapshot

@@ -618,12 +618,15 @@ def _point(
 
 
 def _grid_spacing(sset: Any) -> float | None:
-    src = getattr(sset, "source", None)
-    try:
-        x = np.asarray(src["x"].values, float)
-        y = np.asarray(src["y"].values, float)
-    except Exception:  # noqa: BLE001 - the chained mass has no grid
-        return None
+    x, y = getattr(sset, "grid_x", None), getattr(sset, "grid_y", None)
+    if x is None or y is None:  # a set without its grid at hand: the source's
+        src = getattr(sset, "source", None)
+        try:
+            x = np.asarray(src["x"].values, float)
+            y = np.asarray(src["y"].values, float)
+        except Exception:  # noqa: BLE001 - the chained mass has no grid
+            return None
+    x, y = np.asarray(x, float), np.asarray(y, float)
     hx = float(np.median(np.abs(np.diff(x)))) if x.size > 1 else 0.0
     hy = float(np.median(np.abs(np.diff(y)))) if y.size > 1 else 0.0
     return max(hx, hy) or None

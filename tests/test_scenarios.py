@@ -524,3 +524,98 @@ r_phi = [0.82]
         assert log.config["length_units"] == "km"
         truth = log["/frontal_points/truth"]["p_tilde"].values
         np.testing.assert_allclose(truth, from_file.truth(k)[0], rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# A field dataset's scenario set from the cache: the ensemble is loaded only when asked for
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def front_file(tmp_path):
+    """The analytic ensemble as a NetCDF file with time and geo attributes, and its recipe."""
+    ds, _ = tanh_ensemble()
+    ds.attrs.update(lat_origin=30.0, lon_origin=140.0, lat0=31.0)
+    path = tmp_path / "front.nc"
+    ds.to_netcdf(path, engine=S_engine())
+    spec = dict(FRONT_RECIPE, dataset={"source": str(path), "variable": "phi"})
+    return ds, R.parse_recipe(spec, origin="front file")
+
+
+def S_engine():
+    from recorders.ensembles.cache import netcdf_engine
+
+    return netcdf_engine()
+
+
+def _counting_loads(monkeypatch):
+    calls = []
+    real = S._load_source
+
+    def counting(*args, **kwargs):
+        calls.append(args[0].name)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(S, "_load_source", counting)
+    return calls
+
+
+def test_a_cached_field_set_flies_without_loading_its_ensemble(front_file, monkeypatch):
+    ds, recipe = front_file
+    first = S.build_scenarios(recipe, progress=False)  # projects, and caches every instance
+    calls = _counting_loads(monkeypatch)
+    second = S.build_scenarios(recipe, progress=False)
+    k = second.instances[0]
+    sc1, sc2 = first.scenario(k), second.scenario(k)
+    assert calls == []  # neither the set nor a scenario of a cached instance loaded it
+    # the field is a read-only map of the cached member, and measures the same numbers
+    assert not sc2.measure.phi.flags.writeable
+    rng = np.random.default_rng(5)
+    q = np.stack([rng.uniform(0.1, 1.9, (7, 4)), rng.uniform(-0.9, 0.9, (7, 4))], axis=-1)
+    for t in (0, 57, 119):
+        np.testing.assert_array_equal(sc2.measure(t, q[t % 7]), sc1.measure(t, q[t % 7]))
+    np.testing.assert_array_equal(sc2.truth_p_tilde, sc1.truth_p_tilde)
+    # what the logs take from the source: units, names, grid and origin attributes
+    for name in ("length_units", "scalar_name", "scalar_units", "origin_attrs"):
+        assert getattr(second, name) == getattr(first, name), name
+    assert first.origin_attrs["lat0"] == 31.0 and first.length_units == "km"
+    np.testing.assert_array_equal(second.grid_x, ds["x"].values)
+    np.testing.assert_array_equal(second.grid_y, ds["y"].values)
+    # asked for, the source is loaded once, and it is the ensemble
+    np.testing.assert_array_equal(second.source["phi"].values, first.source["phi"].values)
+    assert second.source is second.source and calls == [recipe.name]
+
+
+def test_a_missing_or_damaged_field_cache_is_written_again(front_file, monkeypatch):
+    _, recipe = front_file
+    first = S.build_scenarios(recipe, progress=False)
+    k, j = first.instances[:2]
+    path = S._field_path(recipe, first.key, k)
+    want = np.array(np.load(path, allow_pickle=False))
+    np.testing.assert_array_equal(want, first.source["phi"].isel(member=k)
+                                  .transpose("time", "y", "x").values)
+    calls = _counting_loads(monkeypatch)
+    path.unlink()  # a build for the instance notices, and loads the ensemble to write it
+    S.build_scenarios(recipe, instances=[k], progress=False)
+    assert calls == [recipe.name]
+    np.testing.assert_array_equal(np.load(path, allow_pickle=False), want)
+    bad = S._field_path(recipe, first.key, j)  # the wrong shape: a scenario writes it again
+    np.save(bad, np.zeros((2, 2), np.float32))
+    lazy = S.build_scenarios(recipe, instances=(), progress=False)  # a worker's set
+    assert len(calls) == 1
+    sc = lazy.scenario(j)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(np.asarray(sc.measure.phi), first.scenario(j).measure.phi)
+    assert np.load(bad, allow_pickle=False).shape == want.shape
+
+
+def test_a_lazy_set_still_checks_the_split(front_file):
+    _, recipe = front_file
+    S.build_scenarios(recipe, progress=False)
+    wide = R.parse_recipe(dict(FRONT_RECIPE, dataset={"source": recipe.dataset.source,
+                                                      "variable": "phi"},
+                               split={"identification": 10, "simulation": 40}), origin="wide")
+    assert S.scenario_key(wide) == S.scenario_key(recipe)  # the simulation split is not in it
+    for todo in (None, ()):  # (): nothing to project, so the ensemble is not even loaded
+        with pytest.raises(RecipeError, match="has only 14 members"):
+            S.build_scenarios(wide, instances=todo, progress=False)
