@@ -94,7 +94,10 @@ def fig10_figure(analysis: Analysis, *, baseline: str = "lower-bound"):
     log axis, one colour per dataset; ``exact`` dashed in the same colour where present.
     Right, one panel per dataset: ``ε̄(d, c, r) − ε̄(d, baseline, r)`` for every other controller
     c (zero line dotted). The legends sit outside the axes (the datasets' below the left panel,
-    the controllers' below the figure), so no legend covers a curve.
+    the controllers' below the figure), so no legend covers a curve. A controller whose errors
+    equal another's in a panel (Non-reacting and Loners on the chained mass: the same local
+    filter, a linear measurement and common random numbers) is drawn dashed with hollow, larger
+    markers around the other's, and the panel's title says so.
     """
     s = analysis.summary
     datasets = [str(d) for d in s["dataset"].values]
@@ -141,13 +144,27 @@ def fig10_figure(analysis: Analysis, *, baseline: str = "lower-bound"):
             ax.text(0.5, 0.5, f"no {baseline} missions", ha="center", va="center", transform=ax.transAxes)
             continue
         base = err.sel(dataset=d, controller=baseline).values
+        drawn: list[tuple[str, np.ndarray]] = []  # (controller, its curve with NaN off it)
+        same: list[str] = []
         for j, c in enumerate(ctrls):
             if c == baseline:
                 continue
             y = err.sel(dataset=d, controller=c).values - base
             ok = np.isfinite(y) & (r > 0)
-            if ok.any():
+            if not ok.any():
+                continue
+            curve = np.where(ok, y, np.nan)
+            twin = next((o for o, v in drawn if np.array_equal(v, curve, equal_nan=True)), None)
+            if twin is None:
                 ax.plot(r[ok], y[ok], "-o", ms=3, lw=1.3, color=_color(c, j), label=c)
+            else:  # the same numbers as a curve already drawn: hollow and dashed, so both show
+                ax.plot(r[ok], y[ok], "--o", ms=6.5, lw=1.1, mfc="none", mew=1.1,
+                        color=_color(c, j), label=c, zorder=1.9)
+                same.append(f"{c} = {twin}")
+            drawn.append((c, curve))
+        if same:  # said in the title: text inside the panel could sit over a curve
+            ax.set_title(f"{d}: controller − {baseline}\n({'; '.join(same)}: the same errors)",
+                         fontsize=9)
         if k == 0:
             # two lines: on one, the label is taller than the panel and runs into the title
             ax.set_ylabel(f"normalised RMS error\n− {baseline}'s")

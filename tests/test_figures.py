@@ -172,3 +172,39 @@ def test_the_overlap_check_sees_a_legend_over_curves(sweep):
     ax = fig.axes[1]
     ax.legend(loc="center", fontsize=30)
     assert _covered(fig) > 0
+
+
+def test_fig10_shows_a_curve_hidden_under_another(tmp_path):
+    """Two controllers with the same errors (Non-reacting and Loners on the chained mass): the
+    second is drawn hollow and dashed around the first, and the panel's title names the pair."""
+    d = tmp_path / "same"
+    d.mkdir()
+    for ctrl, a in {"loners": 0.3, "non-reacting": 0.3, "lower-bound": 0.1}.items():
+        for r in (0.1, 0.5, 1.3):
+            for i in range(2):
+                write(d / f"cm_{ctrl}_{r}_{i}.mcap", "chained-mass", ctrl, r, i, a * (1 + r))
+    fig = figures.fig10_figure(analyze_logs(d))
+    panel = fig.axes[1]
+    lines = {ln.get_label(): ln for ln in panel.get_lines() if not ln.get_label().startswith("_")}
+    assert set(lines) == {"loners", "non-reacting"}
+    a, b = lines["loners"], lines["non-reacting"]
+    np.testing.assert_array_equal(a.get_ydata(), b.get_ydata())  # the same numbers...
+    hollow = [ln for ln in (a, b) if ln.get_mfc() == "none"]
+    assert len(hollow) == 1
+    second = hollow[0]
+    first = a if second is b else b
+    assert second.get_mfc() == "none" and second.get_linestyle() == "--"  # ...both visible
+    assert second.get_markersize() > first.get_markersize()
+    assert first.get_mfc() != "none" and first.get_linestyle() == "-"
+    assert f"{second.get_label()} = {first.get_label()}" in panel.get_title()
+    assert _covered(fig) == 0
+
+
+def test_fig10_distinct_curves_keep_the_plain_style(sweep):
+    _, res = sweep
+    fig = figures.fig10_figure(res)
+    for ax in fig.axes[1:]:
+        assert "the same errors" not in ax.get_title()
+        for ln in ax.get_lines():
+            if not ln.get_label().startswith("_"):
+                assert ln.get_linestyle() == "-" and ln.get_mfc() != "none", ln.get_label()
