@@ -69,6 +69,7 @@ __all__ = [
     "build_scenarios",
     "cache_dir",
     "scenario_key",
+    "source_key",
     "identification_rms",
 ]
 
@@ -357,6 +358,8 @@ class ScenarioSet:
         mean(|G|) over sites and steps: ``r_phi = r_phi_scaled * mean_abs_G**2``.
     key
         The cache key (:func:`scenario_key`).
+    source_key
+        The key of the members' field cache (:func:`source_key`: the dataset alone).
     source
         The recipe's source, loaded on first use when the set was built from the cache.
     origin_attrs, grid_x, grid_y
@@ -383,6 +386,8 @@ class ScenarioSet:
     scalar_units: str
     key: str
     use_cache: bool = True
+    #: :func:`source_key`: the key of the members' field cache
+    source_key: str = ""
     _source: Any = field(default=None, repr=False, compare=False)
     #: the projection the source supplies itself (None: computed by the projector)
     given_projection: Any = field(default=None, repr=False, compare=False)
@@ -820,6 +825,7 @@ def build_scenarios(
             f"(held-out members: {list(recipe.split.simulation)})"
         )
     key = scenario_key(recipe, ensemble=ensemble)
+    skey = source_key(recipe, ensemble=ensemble)
     core_path = cache_dir() / f"{recipe.name}-{key}.npz"
 
     cached = _load_npz(core_path) if use_cache else None
@@ -827,7 +833,7 @@ def build_scenarios(
         cached = None
     meta = _cached_meta(cached) if cached is not None and ensemble is None else None
     lazy = (meta is not None and not meta["given"]
-            and all(_truth_path(recipe, key, k).is_file() and _field_path(recipe, key, k).is_file()
+            and all(_truth_path(recipe, key, k).is_file() and _field_path(recipe, skey, k).is_file()
                     for k in todo))
     if lazy:  # everything a mission needs is cached: the source loads only if asked for
         options = {k: _thaw(v) for k, v in recipe.dataset.options}
@@ -893,6 +899,7 @@ def build_scenarios(
         scalar_units=meta["scalar_units"],
         key=key,
         use_cache=use_cache,
+        source_key=skey,
         _source=src,
         given_projection=given,
         _source_loader=(lambda: _load_source(recipe)[0]) if lazy else None,
@@ -952,8 +959,23 @@ def _truth_path(recipe: Recipe, key: str, k: int) -> Path:
     return cache_dir() / f"{recipe.name}-{key}-truth-{k:04d}.npz"
 
 
+def source_key(recipe: Recipe, *, ensemble: Any = None) -> str:
+    """SHA-256 (hex, 24 chars) of what a member's field depends on: the dataset alone (as in
+    :func:`scenario_key`, without N, the splits, the projector or the identification), so the
+    studies of one dataset share its members' field cache."""
+    parts: dict[str, Any] = {"cache_version": CACHE_VERSION, "code": _code_digest(),
+                             "dataset": recipe.to_dict()["dataset"]}
+    if ensemble is not None:
+        parts["ensemble_sha256"] = _ensemble_digest(ensemble)
+    elif not recipe.dataset.builtin:
+        parts["file"] = _file_identity(recipe.dataset.source)
+    blob = json.dumps(parts, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:24]
+
+
 def _field_path(recipe: Recipe, key: str, k: int) -> Path:
-    return cache_dir() / f"{recipe.name}-{key}-field-{k:04d}.npy"
+    """Where member k's field is cached (``key``: :func:`source_key`)."""
+    return cache_dir() / f"{recipe.dataset.kind}-{key}-field-{k:04d}.npy"
 
 
 def _member_field(sset: ScenarioSet, k: int) -> np.ndarray:
@@ -962,7 +984,7 @@ def _member_field(sset: ScenarioSet, k: int) -> np.ndarray:
     (``allow_pickle=False``; written once, atomically), so every worker process shares one
     copy through the page cache and never loads the ensemble for it."""
     shape = (sset.n_steps, int(sset.grid_y.size), int(sset.grid_x.size))  # type: ignore[union-attr]
-    path = _field_path(sset.recipe, sset.key, k)
+    path = _field_path(sset.recipe, sset.source_key, k)
     if sset.use_cache and path.is_file():
         try:
             phi = np.load(path, mmap_mode="r", allow_pickle=False)

@@ -590,7 +590,7 @@ def test_a_missing_or_damaged_field_cache_is_written_again(front_file, monkeypat
     _, recipe = front_file
     first = S.build_scenarios(recipe, progress=False)
     k, j = first.instances[:2]
-    path = S._field_path(recipe, first.key, k)
+    path = S._field_path(recipe, first.source_key, k)
     want = np.array(np.load(path, allow_pickle=False))
     np.testing.assert_array_equal(want, first.source["phi"].isel(member=k)
                                   .transpose("time", "y", "x").values)
@@ -599,7 +599,7 @@ def test_a_missing_or_damaged_field_cache_is_written_again(front_file, monkeypat
     S.build_scenarios(recipe, instances=[k], progress=False)
     assert calls == [recipe.name]
     np.testing.assert_array_equal(np.load(path, allow_pickle=False), want)
-    bad = S._field_path(recipe, first.key, j)  # the wrong shape: a scenario writes it again
+    bad = S._field_path(recipe, first.source_key, j)  # the wrong shape: a scenario writes it again
     np.save(bad, np.zeros((2, 2), np.float32))
     lazy = S.build_scenarios(recipe, instances=(), progress=False)  # a worker's set
     assert len(calls) == 1
@@ -619,3 +619,22 @@ def test_a_lazy_set_still_checks_the_split(front_file):
     for todo in (None, ()):  # (): nothing to project, so the ensemble is not even loaded
         with pytest.raises(RecipeError, match="has only 14 members"):
             S.build_scenarios(wide, instances=todo, progress=False)
+
+
+def test_the_members_field_cache_is_shared_by_the_studies_of_a_dataset(front_file, monkeypatch):
+    """N and the projector change the scenario key, not the members' fields: a study with other
+    sites reuses them (and does not load the ensemble for them)."""
+    _, recipe = front_file
+    first = S.build_scenarios(recipe, progress=False)
+    other = R.parse_recipe(dict(FRONT_RECIPE, n_sites=3, dataset={"source": recipe.dataset.source,
+                                                                  "variable": "phi"}), origin="n3")
+    assert S.scenario_key(other) != first.key and S.source_key(other) == first.source_key
+    fields = sorted(S.cache_dir().glob("*-field-*.npy"))
+    assert len(fields) == len(first.instances)
+    second = S.build_scenarios(other, progress=False)  # projects again: the ensemble is loaded
+    assert sorted(S.cache_dir().glob("*-field-*.npy")) == fields
+    calls = _counting_loads(monkeypatch)
+    lazy = S.build_scenarios(other, instances=(), progress=False)
+    k = lazy.instances[0]
+    np.testing.assert_array_equal(lazy.scenario(k).measure.phi, second.scenario(k).measure.phi)
+    assert calls == []
