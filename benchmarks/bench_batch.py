@@ -36,6 +36,9 @@
   missions (its measured CPU time per mission here × missions / 2 workers); ``floor_s``: the
   measured setup + every mission simulated at the Lower Bound's batched cost (lossless) or its
   flop floor (lossy), recorded and analyzed at the libraries' own costs, over 2 workers;
+* ``scaling``: the sweep engine's speedup from one worker to two on this machine (the same
+  800 recorded missions, wall clock); ``study.floor_at_measured_speedup_s`` is the study's
+  floor divided by that speedup instead of by 2 (skipped with ``quick``);
 * ``peak_rss_MiB``: this process's peak resident memory (the batches of 64 above), beside
   ``batch_MiB_budget``, the memory :func:`recorders.batch.mission_bytes` allots such a batch.
 
@@ -414,6 +417,39 @@ def _chunk_with_rss(state: Any, tasks: Any, out_dir: Path) -> list[Any]:
     return [dataclasses.replace(o, worker=f"{o.worker} maxrss_kib:{rss}") for o in outcomes]
 
 
+def _scaling(tmp: Path) -> dict[str, Any]:
+    """How the sweep engine scales from one worker to two on this machine: the same 800
+    chained-mass missions (Lower Bound and Naïve at four noise levels, chunks of 100) recorded
+    by :func:`recorders.sweep.run_chunks` on one worker, then on two (wall clock; the parent's
+    scenario set built first). ``speedup`` = t(1) / t(2): 2 on two idle cores that share
+    nothing; less when the cores share a cache, memory bandwidth or a physical core."""
+    from recorders import recipes, sweep
+
+    recipe = recipes.apply_overrides(recipes.load_recipe("chained-mass"),
+                                     controllers=["lower-bound", "naive"],
+                                     r_phi=[0.01, 0.1, 1.0, 10.0])
+    tasks = recipes.expand(recipe)
+    key = sweep._recipe_key(recipe)
+    needed = tuple(sorted({int(t.instance) for t in tasks}))
+    sweep._worker_state(sweep.WorkerSetup(sweep._sweep_setup, (recipe, needed, False), key))
+    wall = {}
+    for workers in (1, 2):
+        out = tmp / f"scaling-{workers}"
+        out.mkdir(parents=True, exist_ok=True)
+        chunks = sweep.plan_chunks(tasks, key=sweep._task_key, name=sweep._task_name,
+                                   workers=workers)
+        t0 = time.perf_counter()
+        outcomes = sweep.run_chunks(
+            chunks, setup=sweep.WorkerSetup(sweep._sweep_setup, (recipe,), key),
+            chunk_function=sweep._sweep_chunk, out_dir=out, workers=workers, progress=False)
+        wall[workers] = time.perf_counter() - t0
+        if any(o.status != "complete" for o in outcomes):
+            raise RuntimeError("a scaling mission failed")
+    return {"missions": len(tasks), "wall_1_worker_s": round(wall[1], 2),
+            "wall_2_workers_s": round(wall[2], 2), "speedup": round(wall[1] / wall[2], 2),
+            "ideal": 2.0}
+
+
 def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
         "chained-mass", "double-gyre", "kuroshio-front"), instances: int | None = None,
 ) -> dict[str, Any]:
@@ -523,6 +559,10 @@ def run(*, quick: bool = False) -> dict[str, Any]:
                 "setup measured + Σ over missions of (simulation: the Lower Bound's batched cost "
                 "for lossless missions, the flop floor for lossy ones; + orjson + zstd-1 + one "
                 "write a chunk + one log's analysis floor) / 2 workers")
+            # the same floor at the two-worker speedup this machine gives the sweep engine
+            sc = fig["scaling"] = _scaling(tmp)
+            fig["study"]["floor_at_measured_speedup_s"] = round(
+                st["setup_s"] + (st["missions"] * lib_ms + sim_ms) / 1e3 / sc["speedup"], 1)
     fig["figures"] = _figures(fig)
     return fig
 
@@ -571,7 +611,9 @@ def _figures(fig: dict[str, Any]) -> list[dict[str, Any]]:
             "one at a time, projected", st.get("baseline_mission_cpu_s_per_worker"),
             higher_is_better=False, target="≤ 60 s",
             note=(f"setup {st['setup_s']} s, recording {st['record_s']} s, analysis "
-                  f"{st['analysis_s']} s; floor {st.get('floor_s')} s; peak RSS of the study "
+                  f"{st['analysis_s']} s; floor {st.get('floor_s')} s on 2 ideal workers, "
+                  f"{st.get('floor_at_measured_speedup_s')} s at the measured two-worker "
+                  f"speedup {fig.get('scaling', {}).get('speedup')}; peak RSS of the study "
                   f"≤ {st['peak_rss_study_MiB']} MiB")))
     return out
 

@@ -993,16 +993,17 @@ def _member_field(sset: ScenarioSet, k: int) -> np.ndarray:
         except (OSError, ValueError):
             pass  # unreadable: written again below
     phi = sset.source["phi"].isel(member=k).transpose("time", "y", "x").values
-    if sset.use_cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    if sset.use_cache:  # best effort: a cache that cannot be written costs time, not a mission
+        tmp = None
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
             with os.fdopen(fd, "wb") as f:
                 np.save(f, np.ascontiguousarray(phi), allow_pickle=False)
             os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        except OSError:
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
     return phi
 
 

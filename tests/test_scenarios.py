@@ -638,3 +638,19 @@ def test_the_members_field_cache_is_shared_by_the_studies_of_a_dataset(front_fil
     k = lazy.instances[0]
     np.testing.assert_array_equal(lazy.scenario(k).measure.phi, second.scenario(k).measure.phi)
     assert calls == []
+
+
+def test_a_field_cache_that_cannot_be_written_costs_no_mission(front_file, monkeypatch):
+    _, recipe = front_file
+    first = S.build_scenarios(recipe, progress=False)
+    k = first.instances[0]
+    path = S._field_path(recipe, first.source_key, k)
+    path.unlink()
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(S.np, "save", full)
+    lazy = S.build_scenarios(recipe, instances=(), progress=False)
+    np.testing.assert_array_equal(lazy.scenario(k).measure.phi, first.scenario(k).measure.phi)
+    assert not path.exists() and not list(path.parent.glob(f"{path.name}*.tmp"))
