@@ -1,10 +1,14 @@
-"""Batched closed-loop missions: the missions of one design advance together (§4.3–4.4, §6.1).
+"""Batched closed-loop missions: many missions advance together (§4.3–4.4, §6.1).
 
 A sweep of the paper's study (§6.2) flies many missions of one *design* — the same controller,
 channel model and noise level — on different held-out instances with different random streams.
 They share every matrix of eqs. (4)–(6) and of the controller, and differ only in their state.
 :func:`run_batch` advances ``B`` such missions together: the states are ``(B, n)`` arrays and each
-step is one set of NumPy calls for the whole batch, instead of one set per mission.
+step is one set of NumPy calls for the whole batch, instead of one set per mission. A batch may
+also hold several designs that drive the same vehicles (a sweep chunk: one controller at
+consecutive noise levels): each run of one design's missions has its own batched filter, and
+they share the mission loop, the measurements and the recorder; a mission's numbers are those
+it has in a batch of its design alone.
 
 What each mission computes is what :func:`recorders.mission.run_mission` computes:
 
@@ -700,22 +704,66 @@ def _diag_stack(d: np.ndarray) -> np.ndarray:
 # the batched mission loop
 
 
+def _designs(design: ControllerDesign | Sequence[ControllerDesign], n: int) -> list[ControllerDesign]:
+    """One design per mission: ``design`` for all, or the sequence given (one per mission).
+
+    The designs of one call must share the vehicles (the fleet's dynamics and saturation), which
+    the batch advances together; the filters and controllers may differ (a sweep chunk holds
+    one controller at several noise levels)."""
+    if isinstance(design, ControllerDesign):
+        return [design] * n
+    if isinstance(design, (str, bytes)) or not isinstance(design, Sequence):
+        raise PursuitError(
+            f"design must be a ControllerDesign or a sequence of them, got {type(design).__name__}"
+        )
+    designs = list(design)
+    if len(designs) != n:
+        raise PursuitError(f"{n} missions but {len(designs)} designs")
+    for d in designs:
+        if not isinstance(d, ControllerDesign):
+            raise PursuitError(f"design must be a ControllerDesign, got {type(d).__name__}")
+    f0 = designs[0].fleet if designs else None
+    for d in designs[1:]:
+        f = d.fleet
+        if f is f0:
+            continue
+        same = (f.is_integrator == f0.is_integrator and f.vehicle.order == f0.vehicle.order
+                and all(np.array_equal(np.asarray(a), np.asarray(b))
+                        for a, b in ((f.A, f0.A), (f.B, f0.B), (f.C, f0.C)))
+                and np.array_equal(np.asarray(f.umax if f.umax is not None else np.nan),
+                                   np.asarray(f0.umax if f0.umax is not None else np.nan),
+                                   equal_nan=True))
+        if not same:
+            raise DesignError(
+                f"controllers {designs[0].name} and {d.name} drive different vehicles; missions "
+                f"flown together must share the fleet"
+            )
+    return designs
+
+
+def _runs(designs: Sequence[ControllerDesign]) -> list[tuple[int, int, ControllerDesign]]:
+    """The runs of consecutive missions with the same design: ``(start, stop, design)``."""
+    out: list[tuple[int, int, ControllerDesign]] = []
+    for i, d in enumerate(designs):
+        if out and out[-1][2] is d:
+            out[-1] = (out[-1][0], i + 1, d)
+        else:
+            out.append((i, i + 1, d))
+    return out
+
+
 def _prepare(
     scenarios: Sequence[Scenario],
     specs: Sequence[MissionSpec],
-    design: ControllerDesign,
+    designs: Sequence[ControllerDesign],
     configs: Sequence[dict[str, Any] | None] | None = None,
 ) -> tuple[list[dict[str, Any]], list[_Draw]]:
     """Validate like :func:`~recorders.mission.run_mission`; each mission's configuration and
-    the recipe of its random draws."""
-    if not isinstance(design, ControllerDesign):
-        raise PursuitError(
-            f"design must be a ControllerDesign, got {type(design).__name__}"
-        )
+    the recipe of its random draws (``designs``: one per mission, :func:`_designs`)."""
     if len(scenarios) != len(specs):
         raise PursuitError(f"{len(scenarios)} scenarios but {len(specs)} mission specs")
     out_configs, draws = [], []
-    for i, (sc, spec) in enumerate(zip(scenarios, specs)):
+    for i, (sc, spec, design) in enumerate(zip(scenarios, specs, designs)):
         if not isinstance(spec, MissionSpec):
             raise PursuitError(f"spec must be a MissionSpec, got {type(spec).__name__}")
         n = sc.n_sites
@@ -757,10 +805,32 @@ def _same_reference(scenarios: Sequence[Scenario]) -> bool:
     )
 
 
+class _Filters:
+    """The filters of a batch: one :class:`_BatchFilter` per run of consecutive missions with
+    the same design, stepped one after the other on their rows (a mission's numbers are its
+    own run's filter's, the same as in a batch of that design alone)."""
+
+    def __init__(self, designs: Sequence[ControllerDesign], G: np.ndarray, *, share: bool,
+                 exact: bool) -> None:
+        self.runs = [(slice(a, b), _BatchFilter(d, G, b - a, share=share, exact=exact))
+                     for a, b, d in _runs(designs)]
+        self.B = len(designs)
+
+    def step(self, t: int, z_phi: np.ndarray, z_q: np.ndarray, sensor: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if len(self.runs) == 1:
+            return self.runs[0][1].step(t, z_phi, z_q, sensor)
+        n = z_phi.shape[1]
+        u, ph, ps = np.empty((self.B, n)), np.empty((self.B, n)), np.empty((self.B, n))
+        for sl, f in self.runs:
+            u[sl], ph[sl], ps[sl] = f.step(t, z_phi[sl], z_q[sl], sensor[sl])
+        return u, ph, ps
+
+
 @single_threaded_blas
 def _fly_batch(
     scenarios: Sequence[Scenario],
-    design: ControllerDesign,
+    designs: Sequence[ControllerDesign],
     draws: Sequence[_Draw],
     configs: Sequence[dict[str, Any]],
     sink: Any,
@@ -771,7 +841,7 @@ def _fly_batch(
     nb = len(scenarios)
     sc0 = scenarios[0]
     n, t_steps = sc0.n_sites, sc0.n_steps
-    fleet = design.fleet
+    fleet = designs[0].fleet  # every design's (checked by _designs)
     k = fleet.vehicle.order
     nu_phi = np.empty((t_steps, nb, n))
     nu_q = np.empty((t_steps, nb, n))
@@ -803,7 +873,7 @@ def _fly_batch(
     truth = np.stack([s.truth_p_tilde for s in scenarios], axis=1)  # (T, B, N)
     level = np.array([s.level for s in scenarios])[:, None]  # (B, 1)
     measure = _Measure([s.measure for s in scenarios])
-    filt = _BatchFilter(design, sc0.G, nb, share=bool(share_covariance), exact=exact)
+    filt = _Filters(designs, sc0.G, share=bool(share_covariance), exact=exact)
 
     q_tilde = np.empty((t_steps, nb, n))
     vehicle_xy = np.empty((t_steps, nb, n, 2))
@@ -898,16 +968,17 @@ def _groups(scenarios: Sequence[Scenario], size: int) -> list[list[int]]:
     return out
 
 
-def _size(scenarios: Sequence[Scenario], design: ControllerDesign,
+def _size(scenarios: Sequence[Scenario], designs: Sequence[ControllerDesign],
           batch_size: int | None) -> int:
     sc0 = scenarios[0]
     return batch_size_for(len(scenarios), n_steps=sc0.n_steps, n_sites=sc0.n_sites,
-                          n_states=design.system.n_states, batch_size=batch_size)
+                          n_states=max(d.system.n_states for d in designs),
+                          batch_size=batch_size)
 
 
 def run_batch(
     scenarios: Sequence[Scenario],
-    design: ControllerDesign,
+    design: ControllerDesign | Sequence[ControllerDesign],
     specs: Sequence[MissionSpec],
     *,
     batch_size: int | None = None,
@@ -921,8 +992,10 @@ def run_batch(
     ----------
     scenarios : sequence of Scenario
         Each mission's held-out scenario.
-    design : ControllerDesign
-        One design for every mission (a sweep chunk's).
+    design : ControllerDesign or sequence of ControllerDesign
+        One design for every mission, or one per mission (designs that share the vehicles:
+        consecutive missions of one design share its filter's batched arithmetic, and a batch
+        of several designs shares the mission loop).
     specs : sequence of MissionSpec
         Each mission's :class:`~recorders.mission.MissionSpec` (its seed, channel, noise
         variances, burst length and per-vehicle Rφ multipliers, as ``run_mission`` takes it).
@@ -943,14 +1016,15 @@ def run_batch(
         In the missions' order.
     """
     scenarios, specs = list(scenarios), list(specs)
-    configs, draws = _prepare(scenarios, specs, design)
+    designs = _designs(design, len(scenarios))
+    configs, draws = _prepare(scenarios, specs, designs)
     if not scenarios:
         return []
-    size = _size(scenarios, design, batch_size)
+    size = _size(scenarios, designs, batch_size)
     results: list[MissionResult | None] = [None] * len(scenarios)
     for group in _groups(scenarios, size):
         res = _fly_batch(
-            [scenarios[i] for i in group], design, [draws[i] for i in group],
+            [scenarios[i] for i in group], [designs[i] for i in group], [draws[i] for i in group],
             [configs[i] for i in group], None, False, share_covariance, exact,
         )
         for i, r in zip(group, res):
@@ -964,7 +1038,7 @@ def _error_text(exc: BaseException) -> str:
 
 def record_batch(
     missions: Sequence[BatchMission],
-    design: ControllerDesign,
+    design: ControllerDesign | Sequence[ControllerDesign],
     *,
     attachments: Any = None,
     record_field: bool = False,
@@ -992,7 +1066,8 @@ def record_batch(
     ----------
     missions : sequence of BatchMission
         The missions, each with its scenario, spec and log path.
-    design : ControllerDesign
+    design : ControllerDesign or sequence of ControllerDesign
+        One for every mission, or one per mission (see :func:`run_batch`).
     attachments : mapping or sequence of mappings, optional
         ``{"model.npz": arrays or bytes}`` shared by every mission, or one per mission.
     record_field : bool
@@ -1028,12 +1103,13 @@ def record_batch(
     if not ms:
         return []
     scenarios = [m.scenario for m in ms]
-    configs, draws = _prepare(scenarios, [m.spec for m in ms], design, [m.config for m in ms])
+    designs = _designs(design, len(ms))
+    configs, draws = _prepare(scenarios, [m.spec for m in ms], designs, [m.config for m in ms])
     if attachments is None or isinstance(attachments, dict):
         atts = [attachments] * len(ms)
     else:
         atts = list(attachments)
-    size = _size(scenarios, design, batch_size)
+    size = _size(scenarios, designs, batch_size)
     describe = error_text or _error_text
     outcomes: list[BatchOutcome | None] = [None] * len(ms)
 
@@ -1048,7 +1124,7 @@ def record_batch(
         )
         rec.open()
         try:
-            res = _fly_batch(scs, design, [draws[i] for i in group],
+            res = _fly_batch(scs, [designs[i] for i in group], [draws[i] for i in group],
                              [configs[i] for i in group], rec, field, share_covariance, exact)
         except BaseException as exc:
             try:

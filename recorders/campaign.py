@@ -538,11 +538,13 @@ class Campaign:
         *,
         batch_size: int | None = None,
     ) -> list[TaskOutcome]:
-        """Record every task (a chunk sharing one design, typically); one outcome per task.
+        """Record every task (a sweep chunk: one controller at one or more noise levels,
+        typically); one outcome per task.
 
-        The tasks are grouped by design (controller and noise level) and each group is flown
-        by the batched engine (:func:`recorders.batch.record_batch`: ``batch_size`` missions
-        advance together; ``None`` picks it from a memory budget,
+        The tasks are ordered by design (controller and noise level, each designed once) and
+        flown by the batched engine (:func:`recorders.batch.record_batch`: ``batch_size``
+        missions advance together, several designs in one batch sharing its mission loop and
+        recorder; ``None`` picks it from a memory budget,
         :func:`recorders.batch.batch_size_for`) with its batched arithmetic: every log holds
         what :meth:`record` writes (configuration, attachment, status, messages), its numbers
         to round-off, and is the same bytes whatever the batch size and worker count. Each log is written to its temporary
@@ -557,18 +559,32 @@ class Campaign:
         groups: dict[tuple[str, float], list[int]] = {}
         for i, task in enumerate(tasks):
             groups.setdefault((task.controller, float(task.r_phi_scaled)), []).append(i)
-        for members in groups.values():
-            done = self._run_batched([tasks[i] for i in members], out, batch_size)
-            for i, o in zip(members, done):
+        designs: dict[tuple[str, float], Any] = {}
+        for key, members in groups.items():
+            try:
+                designs[key] = (self.design(*key), self.attachment(tasks[members[0]])[0])
+            except Exception as exc:  # noqa: BLE001 - no design: its tasks fail alike, alone
+                if is_environment_error(exc):
+                    raise
+                for i in members:
+                    outcomes[i] = self._run_one(tasks[i], out)
+        # one batch for the chunk, its missions in runs of one design (one recipe's designs
+        # share its vehicles, as record_batch requires)
+        order = [i for key, members in groups.items() if key in designs for i in members]
+        if order:
+            for i, o in zip(order, self._run_batched([tasks[i] for i in order], out,
+                                                     batch_size, designs)):
                 outcomes[i] = o
         return outcomes  # type: ignore[return-value]
 
     def _run_batched(
-        self, tasks: list[MissionTask], out: Path, batch_size: int | None
+        self, tasks: list[MissionTask], out: Path, batch_size: int | None,
+        designs: dict[tuple[str, float], tuple[Any, bytes]],
     ) -> list[TaskOutcome]:
-        """Fly tasks of one design with :func:`recorders.batch.record_batch` (see
-        :meth:`run_tasks`); a task that cannot even be set up (its scenario, its spec) is
-        flown alone by :meth:`_run_one`, which reports it."""
+        """Fly tasks with :func:`recorders.batch.record_batch` (see :meth:`run_tasks`;
+        ``designs``: each task's design and model attachment by (controller, noise level)); a
+        task that cannot even be set up (its scenario, its spec) is flown alone by
+        :meth:`_run_one`, which reports it."""
         from pursuit_replay import schema
 
         from .batch import BatchMission, record_batch
@@ -578,15 +594,10 @@ class Campaign:
         outcomes: dict[int, TaskOutcome] = {}
         ready: list[tuple[int, MissionTask, Path, Path]] = []
         missions: list[BatchMission] = []
-        try:
-            design = self.design(tasks[0].controller, tasks[0].r_phi_scaled)
-            blob, _ = self.attachment(tasks[0])
-        except Exception as exc:  # noqa: BLE001 - no design: every task fails alike
-            if is_environment_error(exc):
-                raise
-            return [self._run_one(t, out) for t in tasks]
+        flown: list[tuple[Any, dict[str, bytes]]] = []  # each mission's design and attachment
         try:
             for i, task in enumerate(tasks):
+                design, blob = designs[(task.controller, float(task.r_phi_scaled))]
                 try:
                     target = _safe_target(out, task.filename)
                     scenario = self.scenario(task.instance)
@@ -604,8 +615,9 @@ class Campaign:
                 os.close(fd)
                 ready.append((i, task, target, tmp))
                 missions.append(BatchMission(scenario, spec, tmp, config))
+                flown.append((design, {schema.MODEL_ATTACHMENT: blob}))
             results = record_batch(
-                missions, design, attachments={schema.MODEL_ATTACHMENT: blob},
+                missions, [d for d, _ in flown], attachments=[a for _, a in flown],
                 record_field=self.recipe.record_field, batch_size=batch_size,
                 flush_every=STEPS_PER_CHUNK, keep_results=True, error_text=_failure_text,
             ) if missions else []

@@ -8,8 +8,10 @@ sweep is embarrassingly parallel, and the log directory *is* the sweep's state:
 * **resume** — a task whose log is already ``complete`` is kept untouched; a task whose log is
   missing, truncated, ``failed`` or ``incomplete`` is (re)run. Interrupting a sweep and running
   the same command again finishes it (DESIGN.md, "Scale");
-* **locality** — tasks are batched into chunks of one ``(dataset, controller, r_phi)`` each, so a
-  worker designs a controller once per chunk and reuses it for every instance of the chunk;
+* **locality** — tasks are batched into chunks of one ``(dataset, controller)`` each, at most
+  :data:`MAX_CHUNK` missions of consecutive noise levels (a whole level's instances, or several
+  levels' when a level has fewer: 4 × 25 for the field datasets), so a worker designs each of a
+  chunk's controllers once and flies the whole chunk as one batch (:meth:`Campaign.run_tasks`);
 * **determinism** — every random stream of a mission is seeded from its task (the recipe's
   seeds), never from the worker, and every worker runs its BLAS on one thread (the thread count
   changes the controller designs at round-off, ~1e-15): 1 worker, N workers and a Dask cluster
@@ -125,15 +127,16 @@ def check_scheduler_address(address: str) -> str:
     return text
 
 
-#: upper bound on missions per chunk. A chunk is one design key whenever the sweep has enough
-#: keys to keep the workers balanced (the paper's 100 instances fit), because a design (up to
-#: ~0.2 s for the modified Riccati iterations) is made once per key and process.
+#: upper bound on missions per chunk, and so on a chunk's batch (the batch step's fixed cost is
+#: shared by all of its missions; beyond ~100 the gain is small and a chunk takes longer to
+#: finish). A chunk holds one controller of one dataset: a whole noise level's instances (the
+#: paper's 100), or several levels' (4 × 25), each level's design made once per chunk.
 MAX_CHUNK = 100
 
 
 @dataclass(frozen=True)
 class Chunk:
-    """A batch of tasks sharing one design key (dataset, controller, r_phi)."""
+    """A batch of tasks sharing one key (by default :func:`_task_key`: dataset, controller)."""
 
     key: tuple[Any, ...]
     tasks: tuple[Any, ...]
@@ -262,8 +265,9 @@ def plan_chunks(
 ) -> list[Chunk]:
     """Batch tasks by design key, then split each batch so the workers stay balanced.
 
-    Tasks sharing ``key(task)`` (dataset, controller, r_phi) go to one chunk, in their original
-    order, so one controller design serves them all. A batch longer than
+    Tasks sharing ``key(task)`` (a sweep's: dataset and controller) go to one chunk, in their
+    original order (noise level by noise level), so a chunk's few designs serve them all and
+    its missions fly as one batch. A batch longer than
     ``min(max_chunk, ceil(n / (4 workers)))`` is split into near-equal pieces: at least about
     four chunks per worker keep the tail of the sweep short and the progress bar moving.
     Chunks are ordered largest first (longest-processing-time-first scheduling), and the last
@@ -735,7 +739,8 @@ def _sweep_chunk(
 
 
 def _task_key(task: Any) -> tuple[Any, ...]:
-    return (task.dataset, task.controller, task.r_phi_scaled)
+    """A chunk's key: one controller of one dataset (its noise levels in the recipe's order)."""
+    return (task.dataset, task.controller)
 
 
 def _task_name(task: Any) -> str:
@@ -765,8 +770,9 @@ def run_sweep(
     overridden (``instances``, ``controllers``, ``r_phi`` as R_φ/mean(|G|)², ``seed``) and
     expanded into missions, one per (noise level, controller, held-out instance). Missions with
     a complete log in ``out_dir`` are kept; the others (no log, truncated, ``failed``,
-    ``incomplete``) are recorded, batched per (dataset, controller, r_phi) so each worker reuses
-    one design over a batch. Each task's seeds come from the task itself
+    ``incomplete``) are recorded, batched per (dataset, controller), at most :data:`MAX_CHUNK`
+    missions of consecutive noise levels a chunk, so each worker designs a chunk's controllers
+    once and flies the chunk as one batch. Each task's seeds come from the task itself
     (:func:`recorders.recipes.mission_seed`), so the logs do not depend on the workers.
 
     Parameters

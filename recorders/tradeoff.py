@@ -748,7 +748,7 @@ def record_study_task(task: StudyTask, state: _StudyState, out_dir: str | os.Pat
 
 
 def _study_chunk(state: _StudyState, tasks: Sequence[StudyTask], out_dir: Path) -> list[Any]:
-    """Record every mission of a chunk (one point and design): ``Campaign.run_tasks``."""
+    """Record every mission of a chunk (one point and controller): ``Campaign.run_tasks``."""
     outcomes: list[Any] = []
     for pid in dict.fromkeys(t.point for t in tasks):
         outcomes += state.campaign(pid).run_tasks([t for t in tasks if t.point == pid], out_dir)
@@ -816,7 +816,8 @@ def run_study(
     mission runs. Then each point's logs are checked by content
     (:meth:`~recorders.campaign.Campaign.plan`: a log of another configuration — a recipe edit,
     another point's keys — is stale), and the missions to record are batched per (point,
-    controller, Rφ) design (:func:`recorders.sweep.plan_chunks`) and run by
+    controller) (:func:`recorders.sweep.plan_chunks`: a chunk's noise levels flown as one batch)
+    and run by
     :func:`recorders.sweep.run_chunks` on a local process pool or a Dask scheduler. Run it
     again to resume.
 
@@ -861,7 +862,7 @@ def run_study(
         if todo:
             key = _study_key(study)
             chunks = sweep.plan_chunks(
-                todo, key=lambda t: (t.point, t.controller, t.r_phi_scaled),
+                todo, key=lambda t: (t.point, t.controller),
                 name=lambda t: t.filename, workers=max(1, n_workers),
             )
             by_name = {t.filename: t for t in todo}

@@ -42,6 +42,7 @@ from recorders.mission import (
 from recorders.recorder import MissionRecorder, npz_bytes
 from recorders.scenarios import BilinearField
 from recorders.threads import single_threaded_blas
+from recorders.vehicles import integrator_vehicle
 
 from test_mission import ALPHA, BETA, N, R_PHI, T, _models, _scenario
 
@@ -211,6 +212,71 @@ def test_logs_are_the_single_mission_s_and_byte_identical_across_batch_sizes(
                     np.testing.assert_array_equal(y, x, err_msg=f"{topic} {f}")
                 else:
                     _close(y, x, tol, f"{topic} {f}")
+
+
+def _mixed(sc):
+    """Missions of several designs sharing the vehicles, in runs and interleaved: (design,
+    spec) per mission. Naïve at two noise levels, Lower Bound, Loners."""
+    from recorders.controllers import design_controller as dc
+
+    def design(name, r):
+        return dc(name, model=sc.model, local_model=sc.local_model, exact=sc.exact, G=sc.G,
+                  r_phi=r, alpha=ALPHA, beta=BETA)
+
+    plan = [("naive", "IL", R_PHI), ("naive", "IL", 3 * R_PHI), ("lower-bound", "PC", R_PHI),
+            ("loners", "NC", R_PHI)]
+    designs = {(n, r): design(n, r) for n, _, r in plan}
+    out = []
+    for j, (n, ch, r) in enumerate(plan * 2):  # each design twice, in two runs
+        for s in (SEEDS[j % 5], SEEDS[(j + 2) % 5]):
+            spec = MissionSpec.for_scenario(sc, channel=ch, alpha=ALPHA, beta=BETA, r_phi=r,
+                                            seed=s)
+            out.append((designs[(n, r)], spec))
+    return out
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_a_batch_of_several_designs_gives_each_mission_its_own_design_s_numbers(sc, exact):
+    """A mission's numbers do not depend on the other designs flown with it: each equals the
+    same mission in a batch of its design alone, bit for bit (either arithmetic)."""
+    mixed = _mixed(sc)
+    together = run_batch([sc] * len(mixed), [d for d, _ in mixed], [p for _, p in mixed],
+                         batch_size=5, exact=exact)
+    for (d, spec), got in zip(mixed, together):
+        (alone,) = run_batch([sc], d, [spec], exact=exact)
+        assert got.config == alone.config
+        for f in FIELDS + ("sensor_delivered", "command_delivered"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(alone, f), err_msg=f)
+
+
+def test_a_batch_of_several_designs_writes_each_design_s_log_bytes(sc, tmp_path):
+    mixed = _mixed(sc)
+    atts = [_att(sc, d, spec) for d, spec in mixed]
+    ms = [BatchMission(sc, spec, tmp_path / f"mixed-{i}.mcap") for i, (_, spec) in enumerate(mixed)]
+    out = record_batch(ms, [d for d, _ in mixed], attachments=atts, batch_size=6, flush_every=2)
+    assert [o.status for o in out] == ["complete"] * len(mixed)
+    for i, ((d, spec), att) in enumerate(zip(mixed, atts)):
+        (o,) = record_batch([BatchMission(sc, spec, tmp_path / f"alone-{i}.mcap")], d,
+                            attachments=att, flush_every=2)
+        assert o.status == "complete"
+        assert (tmp_path / f"mixed-{i}.mcap").read_bytes() == (tmp_path / f"alone-{i}.mcap"
+                                                              ).read_bytes()
+
+
+def test_designs_for_other_vehicles_are_not_flown_together(sc):
+    from pursuit_replay.errors import DesignError
+    from recorders.controllers import design_controller as dc
+
+    a = _design(sc, "naive")
+    b = dc("naive", model=sc.model, G=sc.G, r_phi=R_PHI, alpha=ALPHA, beta=BETA,
+           vehicles=integrator_vehicle(umax=0.05))
+    specs = _specs(sc, "IL", SEEDS[:2])
+    with pytest.raises(DesignError, match="drive different vehicles"):
+        run_batch([sc, sc], [a, b], specs)
+    with pytest.raises(PursuitError, match="2 missions but 1 designs"):
+        run_batch([sc, sc], [a], specs)
+    with pytest.raises(PursuitError, match="must be a ControllerDesign"):
+        run_batch([sc, sc], [a, "naive"], specs)
 
 
 @pytest.mark.parametrize("name, channel", [("naive", "IL"), ("lower-bound", "PC")])

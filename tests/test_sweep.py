@@ -90,6 +90,33 @@ def test_plan_chunks_groups_by_key_and_balances():
     assert sizes == [12, 12, 11, 11, 11, 6, 6, 6, 5, 5, 5, 5, 5]
 
 
+def test_a_sweep_chunk_is_one_controller_over_consecutive_noise_levels():
+    """A chunk holds one controller of one dataset, ≤ MAX_CHUNK missions, its noise levels
+    consecutive in the recipe's order: on the field datasets (25 instances a level) a chunk
+    spans several levels, so its batch is 3–4 times a level's; on the chained mass (100 a
+    level) each chunk is one level."""
+    from recorders import recipes
+    from recorders.sweep import MAX_CHUNK, _task_key, _task_name
+
+    for name, min_levels in (("double-gyre", 3), ("chained-mass", 1)):
+        recipe = recipes.load_recipe(name)
+        order = list(recipe.noise.r_phi_scaled)
+        tasks = recipes.expand(recipe)
+        chunks = plan_chunks(tasks, key=_task_key, name=_task_name, workers=2)
+        assert sorted(n for c in chunks for n in c.names) == sorted(map(_task_name, tasks))
+        head = chunks[: len(chunks) - 8]  # before the tail (2 workers' 4 chunks, halved)
+        assert head
+        for c in chunks:
+            assert len(c.tasks) <= MAX_CHUNK
+            assert {(t.dataset, t.controller) for t in c.tasks} == {c.key}
+            idx = [order.index(t.r_phi_scaled) for t in c.tasks]
+            assert idx == sorted(idx) and set(idx) == set(range(idx[0], idx[-1] + 1))
+        assert min(len({t.r_phi_scaled for t in c.tasks}) for c in head) >= min_levels
+        if name == "chained-mass":
+            assert all(len(c.tasks) == 100 and len({t.r_phi_scaled for t in c.tasks}) == 1
+                       for c in head)
+
+
 def test_plan_chunks_one_chunk_per_key_when_small():
     # limit = min(25, ceil(6 / 4)) = 2: each key's two tasks stay together
     chunks = _chunks(_tasks(6, keys=3), workers=1)
@@ -380,7 +407,7 @@ def test_two_pool_processes_write_the_same_bytes_as_one(tiny, tmp_path):
     recipe = recipes.load_recipe(tiny["recipe"])
     tasks = recipes.expand(recipe)
     chunks = plan_chunks(tasks, key=_task_key, name=_task_name, workers=2, max_chunk=1)
-    assert {c.key for c in chunks} == {(t.dataset, t.controller, t.r_phi_scaled) for t in tasks}
+    assert {c.key for c in chunks} == {(t.dataset, t.controller) for t in tasks}
     with pytest.MonkeyPatch.context() as mp_:
         mp_.setenv("PURSUIT_REPLAY_CACHE", str(tiny["root"] / "cache"))
         outcomes = run_chunks(
