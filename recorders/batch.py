@@ -985,7 +985,8 @@ def run_batch(
     share_covariance: bool = True,
     exact: bool = False,
 ) -> list[MissionResult]:
-    """Fly missions of one design, batched; the same results as one
+    """Fly missions batched (one design, or several driving the same vehicles); the same
+    results as one
     :func:`~recorders.mission.run_mission` per mission (see the module docstring).
 
     Parameters
@@ -1051,7 +1052,8 @@ def record_batch(
     keep_results: bool = False,
     error_text: Callable[[BaseException], str] | None = None,
 ) -> list[BatchOutcome]:
-    """Fly and record missions of one design, batched: one MCAP log per mission.
+    """Fly and record missions batched (one design, or several driving the same vehicles):
+    one MCAP log per mission.
 
     Each ``mission.path`` receives the log :class:`recorders.recorder.MissionRecorder` would
     write for that mission (``mission.config``, or :func:`~recorders.mission.mission_config` of

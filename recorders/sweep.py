@@ -732,7 +732,7 @@ def _sweep_setup(
 def _sweep_chunk(
     state: Campaign, tasks: Sequence[Any], out_dir: Path, *, batch_size: int | None = None
 ) -> list[TaskOutcome]:
-    """Record every mission of a chunk (one design), batched: :meth:`Campaign.run_tasks`
+    """Record every mission of a chunk (one controller), batched: :meth:`Campaign.run_tasks`
     (``functools.partial(_sweep_chunk, batch_size=B)`` pickles by reference, for pool and Dask
     workers)."""
     return state.run_tasks(tasks, out_dir, batch_size=batch_size)

@@ -5,8 +5,9 @@
 and the overrides before anything runs, builds (or loads from the cache) the scenarios —
 ensemble, references, projection, identification (:mod:`recorders.scenarios`) — designs each
 controller once per noise level (:func:`recorders.controllers.design_controller`), and flies
-every mission on the held-out instances, the missions of one design together (the batched
-engine, :func:`recorders.batch.record_batch`, ``--batch N`` at a time), recording each to
+every mission on the held-out instances, the missions of one controller together (the batched
+engine, :func:`recorders.batch.record_batch`, ``--batch N`` at a time, noise levels in turn),
+recording each to
 ``DIR/{dataset}/{controller}/rphi-{Rφ/mean(|G|)²}/instance-{k}.mcap`` — the bytes
 :class:`recorders.recorder.MissionRecorder` writes, whatever N — with the models and gains as
 ``model.npz``. Missions run one process here (:class:`recorders.campaign.Campaign` does the
@@ -67,9 +68,9 @@ def add_size_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_batch_argument(parser: argparse.ArgumentParser) -> None:
-    """``--batch N``: missions of one design flown together (the logs do not depend on it)."""
+    """``--batch N``: missions flown together (the logs do not depend on it)."""
     parser.add_argument("--batch", metavar="N", type=int, default=None, dest="batch",
-                        help="missions of one design flown together (default: adaptive, "
+                        help="missions flown together (default: adaptive, "
                         "within a memory budget); the logs are the same whatever N")
 
 
@@ -141,14 +142,13 @@ _RECORD_CHUNK = 32
 
 
 def _chunks(todo: Sequence[MissionTask], batch: int | None) -> list[list[MissionTask]]:
-    """The tasks in runs of one design, cut into pieces of ``batch`` (default
-    :data:`_RECORD_CHUNK`), in order."""
+    """The tasks in runs of one controller (its noise levels in turn), cut into pieces of
+    ``batch`` (default :data:`_RECORD_CHUNK`), in order."""
     size = batch or _RECORD_CHUNK
     out: list[list[MissionTask]] = []
     for task in todo:
         last = out[-1] if out else None
-        if (last is not None and len(last) < size and last[0].controller == task.controller
-                and last[0].r_phi_scaled == task.r_phi_scaled):
+        if last is not None and len(last) < size and last[0].controller == task.controller:
             last.append(task)
         else:
             out.append([task])
