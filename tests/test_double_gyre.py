@@ -545,16 +545,45 @@ def test_the_default_regime_is_just_past_the_hopf_bifurcation_of_the_tilted_bran
     assert rates[0.0385] < 0 < rates[0.039]
 
 
-def _fp(ens):  # type: ignore[no-untyped-def]
-    from recorders import projector as pj
+@pytest.fixture(scope="module")
+def identify_default(hopf):  # type: ignore[no-untyped-def]
+    """`pursuit-replay identify double-gyre --prefilter 0.5`, run once: the default double gyre
+    exactly as the command builds it (25 members × 176 outputs, seed 0, the regime's level Φ and
+    region; from the user cache, keyed by every parameter, where the hopf fixture put it). Its
+    exit code and standard output, and the 8 reference FPs and the projection it computed —
+    the projection tests below use that projection rather than project the same ensemble onto
+    the same references a second time (the projection is most of a minute)."""
+    import argparse
+    import contextlib
+    import io
 
-    refs = pj.reference_frontal_points(ens, 8)
-    return refs, pj.project(ens, refs)
+    from recorders import projector as pj
+    from recorders.commands import identify
+
+    calls = []
+    real = pj.project
+
+    def spy(ens, refs, *args, **kwargs):  # type: ignore[no-untyped-def]
+        out = real(ens, refs, *args, **kwargs)
+        calls.append((ens, refs, out))
+        return out
+
+    parser = argparse.ArgumentParser()
+    identify.add_arguments(parser)
+    stdout = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(stdout):
+        mp.setattr(pj, "project", spy)
+        rc = identify.run(parser.parse_args(["double-gyre", "--prefilter", "0.5"]))
+    ((ens, refs, proj),) = calls
+    # the ensemble the command projected is the hopf fixture's, and it placed 8 sites
+    assert np.array_equal(ens.phi.values, hopf["ensemble"].phi.values)
+    assert proj.p_tilde.shape == (25, 176, 8)
+    return {"rc": rc, "out": stdout.getvalue(), "refs": refs, "projection": proj}
 
 
 @pytest.fixture(scope="module")
-def hopf_fp(hopf):  # type: ignore[no-untyped-def]
-    return _fp(hopf["ensemble"])
+def hopf_fp(identify_default):  # type: ignore[no-untyped-def]
+    return identify_default["refs"], identify_default["projection"]
 
 
 @pytest.mark.slow
@@ -628,19 +657,13 @@ def test_pc_weighting_shows_one_oscillator_and_cva_does_not(hopf_fp, tmp_path) -
 
 
 @pytest.mark.slow
-def test_identify_projects_the_default_ensemble_without_exclusions_at_several_cells(capsys) -> None:  # type: ignore[no-untyped-def]
+def test_identify_projects_the_default_ensemble_without_exclusions_at_several_cells(identify_default) -> None:  # type: ignore[no-untyped-def]
     # The default double gyre exactly as `pursuit-replay identify double-gyre` builds it
     # (25 members × 176 outputs, seed 0, the regime's level Φ and region; in the user cache,
     # which is keyed by every parameter): no member is excluded (P5), the FPs reach two grid
     # cells RMS at most sites, and identify reports the amplitude of every site.
-    import argparse
-
-    from recorders.commands import identify
-
-    parser = argparse.ArgumentParser()
-    identify.add_arguments(parser)
-    assert identify.run(parser.parse_args(["double-gyre", "--prefilter", "0.5"])) == 0
-    out = capsys.readouterr().out
+    assert identify_default["rc"] == 0
+    out = identify_default["out"]
     assert "P5  excluded realizations: 0 of 25" in out
     line = next(ln for ln in out.splitlines() if "FP amplitude per site [grid cells]:" in ln)
     cells = np.array([float(v) for v in line.split(":", 1)[1].split()])
