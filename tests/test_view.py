@@ -50,6 +50,16 @@ def processes_mentioning(text: str) -> list[int]:
     return out
 
 
+def processes_appearing(text: str, timeout_s: float = 10.0) -> list[int]:
+    """processes_mentioning(text), polled until one appears or timeout_s passes. Popen returns
+    as the child execs; on a busy machine (CI with two test workers, load 4) the first look at
+    /proc right after it found no command line with the port yet."""
+    t_end = time.monotonic() + timeout_s
+    while not (found := processes_mentioning(text)) and time.monotonic() < t_end:
+        time.sleep(0.05)
+    return found
+
+
 def start(*args: str) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
@@ -101,7 +111,7 @@ def test_web_viewer_serves_on_loopback_and_stops_on_ctrl_c():
     port = free_port()
     proc = start(str(GOLDEN), "--port", str(port))
     try:
-        assert processes_mentioning(f"--port {port}")
+        assert processes_appearing(f"--port {port}")
         line = wait_for_line(proc, "Rerun web viewer: ")
         url = line.split(": ", 1)[1].split()[0]
         assert url.startswith(f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A")
