@@ -36,9 +36,10 @@
   missions (its measured CPU time per mission here × missions / 2 workers); ``floor_s``: the
   measured setup + every mission simulated at the Lower Bound's batched cost (lossless) or its
   flop floor (lossy), recorded and analyzed at the libraries' own costs, over 2 workers;
-* ``scaling``: the sweep engine's speedup from one worker to two on this machine (the same
-  800 recorded missions, wall clock); ``study.floor_at_measured_speedup_s`` is the study's
-  floor divided by that speedup instead of by 2 (skipped with ``quick``);
+* ``scaling``: the sweep engine from one worker to two on this machine (the same 800 recorded
+  missions): the wall-clock speedup, and the CPU time the missions take on two workers over
+  one (``contention``); ``study.floor_at_measured_contention_s`` is the study's floor over
+  ``2 / contention`` workers instead of 2 (skipped with ``quick``);
 * ``peak_rss_MiB``: this process's peak resident memory (the batches of 64 above), beside
   ``batch_MiB_budget``, the memory :func:`recorders.batch.mission_bytes` allots such a batch.
 
@@ -419,10 +420,13 @@ def _chunk_with_rss(state: Any, tasks: Any, out_dir: Path) -> list[Any]:
 
 def _scaling(tmp: Path) -> dict[str, Any]:
     """How the sweep engine scales from one worker to two on this machine: the same 800
-    chained-mass missions (Lower Bound and Naïve at four noise levels, chunks of 100) recorded
-    by :func:`recorders.sweep.run_chunks` on one worker, then on two (wall clock; the parent's
-    scenario set built first). ``speedup`` = t(1) / t(2): 2 on two idle cores that share
-    nothing; less when the cores share a cache, memory bandwidth or a physical core."""
+    chained-mass missions (Lower Bound and Naïve at four noise levels) recorded by
+    :func:`recorders.sweep.run_chunks` on one worker, then on two (the pool's server warm, the
+    parent's scenario set built first). ``speedup`` = wall(1) / wall(2), which also carries
+    each pool's fixed cost (start, worker setup: about a second, a large share of these short
+    runs); ``contention`` = the two workers' missions' CPU time over the one worker's (1: the
+    cores share nothing; more when they share a cache, memory bandwidth or a physical core);
+    ``effective_workers`` = 2 / contention, what two workers are worth to the missions."""
     from recorders import recipes, sweep
 
     recipe = recipes.apply_overrides(recipes.load_recipe("chained-mass"),
@@ -432,22 +436,31 @@ def _scaling(tmp: Path) -> dict[str, Any]:
     key = sweep._recipe_key(recipe)
     needed = tuple(sorted({int(t.instance) for t in tasks}))
     sweep._worker_state(sweep.WorkerSetup(sweep._sweep_setup, (recipe, needed, False), key))
-    wall = {}
+    setup = sweep.WorkerSetup(sweep._sweep_setup, (recipe,), key)
+    # the pool's server started and its imports done before either run is timed
+    sweep.run_chunks(sweep.plan_chunks(tasks[:1], key=sweep._task_key, name=sweep._task_name),
+                     setup=setup, chunk_function=sweep._sweep_chunk, out_dir=tmp / "scaling-warm",
+                     workers=1, progress=False)
+    wall, cpu = {}, {}
     for workers in (1, 2):
         out = tmp / f"scaling-{workers}"
         out.mkdir(parents=True, exist_ok=True)
         chunks = sweep.plan_chunks(tasks, key=sweep._task_key, name=sweep._task_name,
                                    workers=workers)
         t0 = time.perf_counter()
-        outcomes = sweep.run_chunks(
-            chunks, setup=sweep.WorkerSetup(sweep._sweep_setup, (recipe,), key),
-            chunk_function=sweep._sweep_chunk, out_dir=out, workers=workers, progress=False)
+        outcomes = sweep.run_chunks(chunks, setup=setup, chunk_function=sweep._sweep_chunk,
+                                    out_dir=out, workers=workers, progress=False)
         wall[workers] = time.perf_counter() - t0
+        cpu[workers] = sum(o.cpu_s for o in outcomes)
         if any(o.status != "complete" for o in outcomes):
             raise RuntimeError("a scaling mission failed")
+    contention = cpu[2] / cpu[1]
     return {"missions": len(tasks), "wall_1_worker_s": round(wall[1], 2),
             "wall_2_workers_s": round(wall[2], 2), "speedup": round(wall[1] / wall[2], 2),
-            "ideal": 2.0}
+            "mission_cpu_1_worker_s": round(cpu[1], 2),
+            "mission_cpu_2_workers_s": round(cpu[2], 2),
+            "contention": round(contention, 3),
+            "effective_workers": round(2.0 / contention, 2), "ideal": 2.0}
 
 
 def _study(tmp: Path, workers: int = 2, *, names: tuple[str, ...] = (
@@ -561,8 +574,9 @@ def run(*, quick: bool = False) -> dict[str, Any]:
                 "write a chunk + one log's analysis floor) / 2 workers")
             # the same floor at the two-worker speedup this machine gives the sweep engine
             sc = fig["scaling"] = _scaling(tmp)
-            fig["study"]["floor_at_measured_speedup_s"] = round(
-                st["setup_s"] + (st["missions"] * lib_ms + sim_ms) / 1e3 / sc["speedup"], 1)
+            fig["study"]["floor_at_measured_contention_s"] = round(
+                st["setup_s"] + (st["missions"] * lib_ms + sim_ms) / 1e3
+                / sc["effective_workers"], 1)
     fig["figures"] = _figures(fig)
     return fig
 
@@ -612,8 +626,9 @@ def _figures(fig: dict[str, Any]) -> list[dict[str, Any]]:
             higher_is_better=False, target="≤ 60 s",
             note=(f"setup {st['setup_s']} s, recording {st['record_s']} s, analysis "
                   f"{st['analysis_s']} s; floor {st.get('floor_s')} s on 2 ideal workers, "
-                  f"{st.get('floor_at_measured_speedup_s')} s at the measured two-worker "
-                  f"speedup {fig.get('scaling', {}).get('speedup')}; peak RSS of the study "
+                  f"{st.get('floor_at_measured_contention_s')} s at the two workers' measured "
+                  f"worth ({fig.get('scaling', {}).get('effective_workers')} workers); peak "
+                  f"RSS of the study "
                   f"≤ {st['peak_rss_study_MiB']} MiB")))
     return out
 
