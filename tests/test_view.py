@@ -79,15 +79,28 @@ def wait_for_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 120.0)
     raise AssertionError(f"no line starting {prefix!r} within {timeout_s} s")
 
 
+#: how long a stop may take: a few seconds when idle; a clean-clone CI run (no byte-code cache,
+#: two test workers, one building the double gyre on two threads) once took over 30 s
+STOP_TIMEOUT_S = 90.0
+
+
 def interrupt_and_check(proc: subprocess.Popen, port: int) -> None:
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the terminal's foreground group
+    t0 = time.monotonic()
     try:
-        rc = proc.wait(timeout=30)
+        rc = proc.wait(timeout=STOP_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
-        raise AssertionError("view did not stop within 30 s of SIGINT") from None
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            err = "(its output could not be read)"
+        tail = " | ".join(err.strip().splitlines()[-6:])
+        raise AssertionError(f"view did not stop within {STOP_TIMEOUT_S:.0f} s of SIGINT; the "
+                             f"end of its stderr: {tail}") from None
+    took = time.monotonic() - t0
     err = proc.stderr.read()
-    assert rc == 0, err
+    assert rc == 0, f"{err} (stopped {took:.1f} s after SIGINT)"
     assert "Traceback" not in err
     deadline = time.monotonic() + 10
     def left() -> list[int]:  # view itself (--port P) and the web viewer it started
