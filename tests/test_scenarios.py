@@ -531,21 +531,37 @@ r_phi = [0.82]
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def front_file(tmp_path):
-    """The analytic ensemble as a NetCDF file with time and geo attributes, and its recipe."""
-    ds, _ = tanh_ensemble()
-    ds.attrs.update(lat_origin=30.0, lon_origin=140.0, lat0=31.0)
-    path = tmp_path / "front.nc"
-    ds.to_netcdf(path, engine=S_engine())
-    spec = dict(FRONT_RECIPE, dataset={"source": str(path), "variable": "phi"})
-    return ds, R.parse_recipe(spec, origin="front file")
-
-
-def S_engine():
+@pytest.fixture(scope="module")
+def front_built(tmp_path_factory):
+    """The analytic ensemble as a NetCDF file with time and geo attributes, its recipe, and a
+    cache folder holding its scenario set built once (projection, truth, member fields)."""
     from recorders.ensembles.cache import netcdf_engine
 
-    return netcdf_engine()
+    ds, _ = tanh_ensemble()
+    ds.attrs.update(lat_origin=30.0, lon_origin=140.0, lat0=31.0)
+    root = tmp_path_factory.mktemp("front-file")
+    path = root / "front.nc"
+    ds.to_netcdf(path, engine=netcdf_engine())
+    recipe = R.parse_recipe(dict(FRONT_RECIPE, dataset={"source": str(path), "variable": "phi"}),
+                            origin="front file")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("PURSUIT_REPLAY_CACHE", str(root / "cache"))
+        S.build_scenarios(recipe, progress=False)
+    return ds, recipe, root / "cache"
+
+
+@pytest.fixture
+def front_file(front_built, tmp_path):
+    """:func:`front_built` with a copy of its cache as this test's own."""
+    import shutil
+
+    ds, recipe, cache = front_built
+    shutil.copytree(cache, tmp_path / "cache")
+    return ds, recipe
+
+
+def _member(ds, k):
+    return ds["phi"].isel(member=k).transpose("time", "y", "x").values
 
 
 def _counting_loads(monkeypatch):
@@ -562,56 +578,54 @@ def _counting_loads(monkeypatch):
 
 def test_a_cached_field_set_flies_without_loading_its_ensemble(front_file, monkeypatch):
     ds, recipe = front_file
-    first = S.build_scenarios(recipe, progress=False)  # projects, and caches every instance
     calls = _counting_loads(monkeypatch)
-    second = S.build_scenarios(recipe, progress=False)
-    k = second.instances[0]
-    sc1, sc2 = first.scenario(k), second.scenario(k)
+    sset = S.build_scenarios(recipe, progress=False)
+    k = sset.instances[0]
+    sc = sset.scenario(k)
     assert calls == []  # neither the set nor a scenario of a cached instance loaded it
-    # the field is a read-only map of the cached member, and measures the same numbers
-    assert not sc2.measure.phi.flags.writeable
+    # the field is a read-only map of the member, and measures what the ensemble's own does
+    assert not sc.measure.phi.flags.writeable
+    np.testing.assert_array_equal(sc.measure.phi, _member(ds, k))
+    own = S.BilinearField(ds["x"].values, ds["y"].values, _member(ds, k))
     rng = np.random.default_rng(5)
     q = np.stack([rng.uniform(0.1, 1.9, (7, 4)), rng.uniform(-0.9, 0.9, (7, 4))], axis=-1)
     for t in (0, 57, 119):
-        np.testing.assert_array_equal(sc2.measure(t, q[t % 7]), sc1.measure(t, q[t % 7]))
-    np.testing.assert_array_equal(sc2.truth_p_tilde, sc1.truth_p_tilde)
+        np.testing.assert_array_equal(sc.measure(t, q[t % 7]), own(t, q[t % 7]))
     # what the logs take from the source: units, names, grid and origin attributes
-    for name in ("length_units", "scalar_name", "scalar_units", "origin_attrs"):
-        assert getattr(second, name) == getattr(first, name), name
-    assert first.origin_attrs["lat0"] == 31.0 and first.length_units == "km"
-    np.testing.assert_array_equal(second.grid_x, ds["x"].values)
-    np.testing.assert_array_equal(second.grid_y, ds["y"].values)
+    assert (sset.length_units, sset.scalar_name, sset.scalar_units) == ("km", "phi", "1")
+    assert {k: sset.origin_attrs[k] for k in ("lat_origin", "lon_origin", "lat0")} == {
+        "lat_origin": 30.0, "lon_origin": 140.0, "lat0": 31.0}
+    assert sset.origin_attrs == S._source_meta(S._load_source(recipe)[0], None)["origin_attrs"]
+    np.testing.assert_array_equal(sset.grid_x, ds["x"].values)
+    np.testing.assert_array_equal(sset.grid_y, ds["y"].values)
+    calls.clear()
     # asked for, the source is loaded once, and it is the ensemble
-    np.testing.assert_array_equal(second.source["phi"].values, first.source["phi"].values)
-    assert second.source is second.source and calls == [recipe.name]
+    np.testing.assert_array_equal(sset.source["phi"].values, ds["phi"].values)
+    assert sset.source is sset.source and calls == [recipe.name]
 
 
 def test_a_missing_or_damaged_field_cache_is_written_again(front_file, monkeypatch):
-    _, recipe = front_file
-    first = S.build_scenarios(recipe, progress=False)
+    ds, recipe = front_file
+    calls = _counting_loads(monkeypatch)
+    first = S.build_scenarios(recipe, instances=(), progress=False)
     k, j = first.instances[:2]
     path = S._field_path(recipe, first.source_key, k)
-    want = np.array(np.load(path, allow_pickle=False))
-    np.testing.assert_array_equal(want, first.source["phi"].isel(member=k)
-                                  .transpose("time", "y", "x").values)
-    calls = _counting_loads(monkeypatch)
     path.unlink()  # a build for the instance notices, and loads the ensemble to write it
     S.build_scenarios(recipe, instances=[k], progress=False)
     assert calls == [recipe.name]
-    np.testing.assert_array_equal(np.load(path, allow_pickle=False), want)
+    np.testing.assert_array_equal(np.load(path, allow_pickle=False), _member(ds, k))
     bad = S._field_path(recipe, first.source_key, j)  # the wrong shape: a scenario writes it again
     np.save(bad, np.zeros((2, 2), np.float32))
     lazy = S.build_scenarios(recipe, instances=(), progress=False)  # a worker's set
     assert len(calls) == 1
     sc = lazy.scenario(j)
     assert len(calls) == 2
-    np.testing.assert_array_equal(np.asarray(sc.measure.phi), first.scenario(j).measure.phi)
-    assert np.load(bad, allow_pickle=False).shape == want.shape
+    np.testing.assert_array_equal(np.asarray(sc.measure.phi), _member(ds, j))
+    np.testing.assert_array_equal(np.load(bad, allow_pickle=False), _member(ds, j))
 
 
 def test_a_lazy_set_still_checks_the_split(front_file):
     _, recipe = front_file
-    S.build_scenarios(recipe, progress=False)
     wide = R.parse_recipe(dict(FRONT_RECIPE, dataset={"source": recipe.dataset.source,
                                                       "variable": "phi"},
                                split={"identification": 10, "simulation": 40}), origin="wide")
@@ -621,30 +635,28 @@ def test_a_lazy_set_still_checks_the_split(front_file):
             S.build_scenarios(wide, instances=todo, progress=False)
 
 
-def test_the_members_field_cache_is_shared_by_the_studies_of_a_dataset(front_file, monkeypatch):
-    """N and the projector change the scenario key, not the members' fields: a study with other
-    sites reuses them (and does not load the ensemble for them)."""
+def test_the_members_field_cache_is_shared_by_the_studies_of_a_dataset(front_file):
+    """N and the projector change the scenario key, not what a member's field is cached under."""
     _, recipe = front_file
-    first = S.build_scenarios(recipe, progress=False)
-    other = R.parse_recipe(dict(FRONT_RECIPE, n_sites=3, dataset={"source": recipe.dataset.source,
-                                                                  "variable": "phi"}), origin="n3")
-    assert S.scenario_key(other) != first.key and S.source_key(other) == first.source_key
-    fields = sorted(S.cache_dir().glob("*-field-*.npy"))
-    assert len(fields) == len(first.instances)
-    second = S.build_scenarios(other, progress=False)  # projects again: the ensemble is loaded
-    assert sorted(S.cache_dir().glob("*-field-*.npy")) == fields
-    calls = _counting_loads(monkeypatch)
-    lazy = S.build_scenarios(other, instances=(), progress=False)
-    k = lazy.instances[0]
-    np.testing.assert_array_equal(lazy.scenario(k).measure.phi, second.scenario(k).measure.phi)
-    assert calls == []
+    sset = S.build_scenarios(recipe, instances=(), progress=False)
+    other = R.parse_recipe(dict(FRONT_RECIPE, n_sites=3, projector={"level": 0.1},
+                                dataset={"source": recipe.dataset.source, "variable": "phi"}),
+                           origin="n3")
+    assert S.scenario_key(other) != sset.key
+    assert S.source_key(other) == sset.source_key
+    k = sset.instances[0]
+    assert S._field_path(other, S.source_key(other), k) == S._field_path(recipe, sset.source_key, k)
+    moved = R.parse_recipe(dict(FRONT_RECIPE, dataset={"source": recipe.dataset.source,
+                                                       "variable": "phi", "depth": 5.0}),
+                           origin="another level")
+    assert S.source_key(moved) != sset.source_key  # another field of the file: other members
 
 
 def test_a_field_cache_that_cannot_be_written_costs_no_mission(front_file, monkeypatch):
-    _, recipe = front_file
-    first = S.build_scenarios(recipe, progress=False)
-    k = first.instances[0]
-    path = S._field_path(recipe, first.source_key, k)
+    ds, recipe = front_file
+    sset = S.build_scenarios(recipe, instances=(), progress=False)
+    k = sset.instances[0]
+    path = S._field_path(recipe, sset.source_key, k)
     path.unlink()
 
     def full(*args, **kwargs):
@@ -652,5 +664,5 @@ def test_a_field_cache_that_cannot_be_written_costs_no_mission(front_file, monke
 
     monkeypatch.setattr(S.np, "save", full)
     lazy = S.build_scenarios(recipe, instances=(), progress=False)
-    np.testing.assert_array_equal(lazy.scenario(k).measure.phi, first.scenario(k).measure.phi)
+    np.testing.assert_array_equal(lazy.scenario(k).measure.phi, _member(ds, k))
     assert not path.exists() and not list(path.parent.glob(f"{path.name}*.tmp"))
