@@ -61,11 +61,24 @@ def processes_appearing(text: str, timeout_s: float = 10.0) -> list[int]:
 
 
 def start(*args: str) -> subprocess.Popen:
+    """The command as a terminal starts it: a session of its own, Ctrl-C at its default.
+
+    A test run started as a background job inherits SIGINT ignored (a shell without job control
+    ignores it in asynchronous commands), and an ignored signal stays ignored across exec, so
+    the command would never see Ctrl-C. A caught signal is reset to its default by exec: SIGINT
+    is caught here for the moment of the start."""
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.Popen([sys.executable, "-m", "pursuit_replay.cli", "view", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen([sys.executable, "-m", "pursuit_replay.cli", "view", *args],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, start_new_session=True)
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def wait_for_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 120.0) -> str:
@@ -79,9 +92,8 @@ def wait_for_line(proc: subprocess.Popen, prefix: str, timeout_s: float = 120.0)
     raise AssertionError(f"no line starting {prefix!r} within {timeout_s} s")
 
 
-#: how long a stop may take: a few seconds when idle; a clean-clone CI run (no byte-code cache,
-#: two test workers, one building the double gyre on two threads) once took over 30 s
-STOP_TIMEOUT_S = 90.0
+#: how long a stop may take (a few seconds, idle or loaded)
+STOP_TIMEOUT_S = 30.0
 
 
 def interrupt_and_check(proc: subprocess.Popen, port: int) -> None:
