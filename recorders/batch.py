@@ -81,6 +81,7 @@ from pursuit_replay.errors import DesignError, PursuitError
 
 from .channels import make_channel
 from .controllers import ControllerDesign, runtime_gradient
+from .estimators import joseph_prior
 from .mission import MissionResult, MissionSpec, Scenario, mission_config
 from .scenarios import BilinearField, ChainedMassField
 from .threads import single_threaded_blas
@@ -573,17 +574,7 @@ class _BatchFilter:
         """The shared covariance's update by the single filter's operations (its Joseph form,
         ``K`` from ``solT``), stored as ``P_shared``; returns the p̂ variance (p,)."""
         n = self.n
-        H, R, Sz = self._H, self._R, self._Sz
-        K = solT[1 : 1 + n]
-        F = self._A - K @ H
-        P0 = F @ P @ F.T
-        P0 += self._Q
-        KS = K @ Sz[:n].T
-        P0 -= KS
-        P0 -= KS.T
-        P0 += K @ R @ K.T
-        P0 += P0.T
-        P0 *= 0.5
+        P0 = joseph_prior(self._A, solT[1 : 1 + n], self._H, P, self._Q, self._Sz[:n], self._R)
         v = (ACP[n:] * self._Cy).sum(axis=1)
         v += self._rv_diag
         v -= (MY[n:] * solT[1 + n :]).sum(axis=1)

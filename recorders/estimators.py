@@ -89,6 +89,7 @@ __all__ = [
     "LinearSystem",
     "linear_system",
     "NetworkedKalmanFilter",
+    "joseph_prior",
     "steady_state_prior",
     "intermittent_prior",
 ]
@@ -588,6 +589,24 @@ def intermittent_prior(
     )
 
 
+def joseph_prior(A: np.ndarray, K: np.ndarray, H: np.ndarray, P: np.ndarray, Q: np.ndarray,
+                 S: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The predictor covariance with correlated noise in Joseph form, ``K = M Σ⁻¹``:
+    ``½ (X + Xᵀ)``, ``X = (A − K H) P (A − K H)ᵀ + Q − K Sᵀ − S Kᵀ + K R Kᵀ``, by one fixed
+    sequence of operations (the single filter's and the batch's shared covariance's, so their
+    numbers are the same bit for bit)."""
+    F = A - K @ H
+    P0 = F @ P @ F.T
+    P0 += Q
+    KS = K @ S.T
+    P0 -= KS
+    P0 -= KS.T
+    P0 += K @ R @ K.T
+    P0 += P0.T
+    P0 *= 0.5
+    return P0
+
+
 class NetworkedKalmanFilter:
     """Time-varying Kalman filter: correlated noise, missed measurements, uncertain control.
 
@@ -798,15 +817,7 @@ class NetworkedKalmanFilter:
         # make it indefinite. The difference form did, with precise sensors: a double-gyre
         # mission at Rφ/mean|G|² = 0.01 failed with an indefinite Σ at step 120.
         K = sol[:, 1 : 1 + n].T
-        F = self._A - K @ Hm
-        P0 = F @ P @ F.T
-        P0 += self._Q
-        KS = K @ Szm[:n].T
-        P0 -= KS
-        P0 -= KS.T
-        P0 += K @ Rm @ K.T
-        P0 += P0.T
-        P0 *= 0.5
+        P0 = joseph_prior(self._A, K, Hm, P, self._Q, Szm[:n], Rm)
         self.P_pred0 = P0
         var = (ACP[n:] * self._Cy).sum(axis=1)
         var += self._rv_diag
