@@ -392,7 +392,7 @@ def load_recipe(source: str | os.PathLike[str]) -> Recipe:
     """
     text = os.fspath(source)
     builtins = builtin_recipes()
-    if text in builtins and not Path(text).exists():
+    if text in builtins and not Path(text).is_file():  # a folder named so (a demo-out) is no recipe
         path = builtins[text]
         origin = f"builtin:{text}"
     else:

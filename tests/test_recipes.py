@@ -460,3 +460,13 @@ def test_vehicle_speed_limit_reaches_the_design_and_is_validated(tmp_path):
     # the field recipes cap the vehicles at two grid cells per step (km)
     assert R.load_recipe("double-gyre").vehicle_u_max == pytest.approx(2 * 1000 / 64)
     assert R.load_recipe("kuroshio-front").vehicle_u_max == pytest.approx(2 * 4.5)
+
+
+def test_a_folder_named_like_a_built_in_recipe_does_not_hide_it(tmp_path, monkeypatch):
+    """`pursuit-replay demo --out demo` then `pursuit-replay demo` again: ./demo is a folder of
+    logs, not a recipe file; a file of that name is still the user's recipe."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demo").mkdir()
+    assert R.load_recipe("demo").origin == "builtin:demo"
+    (tmp_path / "chained-mass").write_text('name = "mine"\n[dataset]\nsource = "chained-mass"\n')
+    assert R.load_recipe("chained-mass").origin == "chained-mass"
